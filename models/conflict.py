@@ -1,0 +1,112 @@
+"""Conflict labels for the conflict loss (paper Sec. 3.3): which vocabulary trajectories collide
+with other agents' ground-truth future boxes, or leave the road.
+
+numpy only, vectorised over the whole vocabulary, so the same check serves as the service-side
+rule-based filter of top-K proposals against *predicted* agents and lanes.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+EGO_LENGTH, EGO_WIDTH = 5.0, 2.0  # highway-env's vehicle box, metres
+LANE_HALF_WIDTH = 2.0  # highway-env lanes are 4 m; "on road" = within half a lane of a centreline
+
+
+def trajectory_headings(trajectories: np.ndarray) -> np.ndarray:
+    """(..., T, 2) waypoints from the origin -> (..., T) heading of each step's displacement.
+    A near-zero step (standing still) keeps heading 0, the ego's current heading."""
+    prev = np.concatenate([np.zeros_like(trajectories[..., :1, :]), trajectories[..., :-1, :]], axis=-2)
+    d = trajectories - prev
+    moving = np.linalg.norm(d, axis=-1) > 1e-3
+    return np.where(moving, np.arctan2(d[..., 1], d[..., 0]), 0.0)
+
+
+def boxes_overlap(
+    c1: np.ndarray, h1: np.ndarray, size1: np.ndarray, c2: np.ndarray, h2: np.ndarray, size2: np.ndarray
+) -> np.ndarray:
+    """Separating-axis test for oriented rectangles, broadcast over leading dims.
+
+    c: (..., 2) centres; h: (...) headings; size: (..., 2) full length and width."""
+    d = c2 - c1
+    axes1 = np.stack([np.cos(h1), np.sin(h1)], -1), np.stack([-np.sin(h1), np.cos(h1)], -1)
+    axes2 = np.stack([np.cos(h2), np.sin(h2)], -1), np.stack([-np.sin(h2), np.cos(h2)], -1)
+    half1, half2 = size1 / 2, size2 / 2
+    overlap = np.ones(np.broadcast_shapes(d.shape[:-1], h1.shape, h2.shape), dtype=bool)
+    for u in (*axes1, *axes2):
+        r1 = half1[..., 0] * np.abs(np.sum(u * axes1[0], -1)) + half1[..., 1] * np.abs(
+            np.sum(u * axes1[1], -1)
+        )
+        r2 = half2[..., 0] * np.abs(np.sum(u * axes2[0], -1)) + half2[..., 1] * np.abs(
+            np.sum(u * axes2[1], -1)
+        )
+        overlap &= np.abs(np.sum(d * u, -1)) <= r1 + r2
+    return overlap
+
+
+def collides(
+    trajectories: np.ndarray,
+    agent_boxes: np.ndarray,
+    agent_future: np.ndarray,
+    agent_future_valid: np.ndarray,
+) -> np.ndarray:
+    """(N, T, 2) ego trajectories vs agents -> (N,) bool, True if the ego box at any waypoint
+    overlaps an agent's box at the same time.
+
+    agent_boxes (A, 6): x, y, length, width, cos, sin (ego frame, now); agent_future (A, T, 2)
+    offsets from the agent's current position; agent_future_valid (A, T). Agents keep their
+    current heading over the 3 s horizon (highway-env agents barely turn in that time)."""
+    if len(agent_boxes) == 0:
+        return np.zeros(len(trajectories), dtype=bool)
+    ego_h = trajectory_headings(trajectories)  # (N, T)
+    agent_pos = agent_boxes[:, None, :2] + agent_future  # (A, T, 2)
+    agent_h = np.arctan2(agent_boxes[:, 5], agent_boxes[:, 4])  # (A,)
+    hit = boxes_overlap(
+        trajectories[:, :, None, :],  # (N, T, 1, 2)
+        ego_h[:, :, None],
+        np.array([EGO_LENGTH, EGO_WIDTH]),
+        agent_pos[None].transpose(0, 2, 1, 3),  # (1, T, A, 2)
+        agent_h[None, None, :],
+        agent_boxes[None, None, :, 2:4],
+    )  # (N, T, A)
+    return (hit & agent_future_valid.T[None]).any(axis=(1, 2))
+
+
+def off_road(trajectories: np.ndarray, centrelines: np.ndarray, reach: float) -> np.ndarray:
+    """(N, T, 2) trajectories vs lane centrelines (L, P, 2) -> (N,) bool, True if any waypoint
+    is more than LANE_HALF_WIDTH from every lane, highway-env's own on-road rule.
+
+    Assumes lanes run roughly along the ego's x axis (highway and merge): a lane's lateral
+    position at a waypoint's x is interpolated along its polyline. A lane that reaches the end of
+    the recorded stretch (`reach`, metres ahead) is extended beyond it; one that ends earlier
+    (a merge lane) is not. With no lane known, nothing is flagged."""
+    if len(centrelines) == 0:
+        return np.zeros(len(trajectories), dtype=bool)
+    x, y = trajectories[..., 0], trajectories[..., 1]  # (N, T)
+    on = np.zeros(x.shape, dtype=bool)
+    for line in centrelines:
+        order = np.argsort(line[:, 0])
+        lx, ly = line[order, 0], line[order, 1]
+        x_max = np.inf if lx[-1] >= reach - 2.0 else lx[-1] + 1.0
+        within = (x >= lx[0] - 1.0) & (x <= x_max)
+        on |= within & (np.abs(y - np.interp(x, lx, ly)) <= LANE_HALF_WIDTH)
+    return ~on.all(axis=1)
+
+
+def conflict_labels(
+    vocabulary: np.ndarray,
+    agent_boxes: np.ndarray,
+    agent_future: np.ndarray,
+    agent_future_valid: np.ndarray,
+    agent_valid: np.ndarray,
+    map_points: np.ndarray,
+    map_classes: np.ndarray,
+    map_valid: np.ndarray,
+    reach: float,
+) -> np.ndarray:
+    """One sample's labels: (N,) bool over the vocabulary (collision or off-road)."""
+    hit = collides(
+        vocabulary, agent_boxes[agent_valid], agent_future[agent_valid], agent_future_valid[agent_valid]
+    )
+    lanes = map_points[map_valid & (map_classes == 0)]
+    return hit | off_road(vocabulary, lanes, reach)

@@ -1,0 +1,118 @@
+"""The one feature builder: raw observations -> model inputs, for training and serving alike.
+
+numpy only (the service imports it without torch). Inputs:
+    images     (history, H, W) uint8: the sensor stack, oldest frame first (see data/highway.py)
+    navi       a navigation class name or index (config.navi_classes)
+    ego_state  a mapping field -> value in SI units, or a vector in config.ego_state_fields order
+Outputs, batched by `stack_features`: images (B, history, H, W) uint8, navi (B, C) float32
+one-hot, ego_state (B, E) float32.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+
+class FeatureError(ValueError):
+    """Bad model input; `field` names the offending input."""
+
+    def __init__(self, field: str, message: str):
+        super().__init__(f"{field}: {message}")
+        self.field = field
+        self.message = message
+
+
+@dataclass(frozen=True)
+class FeatureSpec:
+    image_history: int
+    image_height: int
+    image_width: int
+    navi_classes: tuple[str, ...]
+    ego_state_fields: tuple[str, ...]
+
+    @classmethod
+    def from_config(cls, config) -> FeatureSpec:
+        """From a VADv2Config or its dict form (as stored in an export manifest)."""
+        get = config.get if isinstance(config, Mapping) else lambda k: getattr(config, k)
+        return cls(
+            int(get("image_history")), int(get("image_height")), int(get("image_width")),
+            tuple(get("navi_classes")), tuple(get("ego_state_fields")),
+        )  # fmt: skip
+
+    @property
+    def image_shape(self) -> tuple[int, int, int]:
+        return (self.image_history, self.image_height, self.image_width)
+
+    def images(self, images: np.ndarray, field: str = "images") -> np.ndarray:
+        arr = np.asarray(images)
+        if arr.dtype != np.uint8:
+            raise FeatureError(field, f"expected dtype uint8, got {arr.dtype}")
+        if arr.shape != self.image_shape:
+            raise FeatureError(
+                field,
+                f"expected shape {list(self.image_shape)} (history, height, width), got {list(arr.shape)}",
+            )
+        return arr
+
+    def navi(self, navi: str | int, field: str = "navi") -> np.ndarray:
+        """A class name or index -> (C,) float32 one-hot."""
+        if isinstance(navi, str):
+            if navi not in self.navi_classes:
+                raise FeatureError(
+                    field, f"unknown navigation command {navi!r}; expected one of {list(self.navi_classes)}"
+                )
+            index = self.navi_classes.index(navi)
+        elif isinstance(navi, (int, np.integer)) and not isinstance(navi, bool):
+            if not 0 <= int(navi) < len(self.navi_classes):
+                raise FeatureError(
+                    field, f"navigation index {navi} out of range 0..{len(self.navi_classes) - 1}"
+                )
+            index = int(navi)
+        else:
+            raise FeatureError(field, f"expected a class name or index, got {type(navi).__name__}")
+        one_hot = np.zeros(len(self.navi_classes), np.float32)
+        one_hot[index] = 1.0
+        return one_hot
+
+    def ego_state(
+        self, ego: Mapping[str, float] | Sequence[float] | np.ndarray, field: str = "ego_state"
+    ) -> np.ndarray:
+        """Named fields (all required, no extras) or a vector in field order -> (E,) float32."""
+        if isinstance(ego, Mapping):
+            missing = [f for f in self.ego_state_fields if f not in ego]
+            extra = [k for k in ego if k not in self.ego_state_fields]
+            if missing or extra:
+                raise FeatureError(
+                    field,
+                    f"expected fields {list(self.ego_state_fields)}; missing {missing}, unknown {extra}",
+                )
+            values = [ego[f] for f in self.ego_state_fields]
+        else:
+            values = ego
+        try:
+            vec = np.asarray(values, dtype=np.float32)
+        except (TypeError, ValueError):
+            raise FeatureError(field, "expected numbers") from None
+        if vec.shape != (len(self.ego_state_fields),):
+            raise FeatureError(
+                field,
+                f"expected {len(self.ego_state_fields)} values {list(self.ego_state_fields)}, got shape {list(vec.shape)}",
+            )
+        if not np.isfinite(vec).all():
+            raise FeatureError(field, "contains NaN or Inf")
+        return vec
+
+    def build(self, images, navi, ego_state) -> dict[str, np.ndarray]:
+        return {
+            "images": self.images(images),
+            "navi": self.navi(navi),
+            "ego_state": self.ego_state(ego_state),
+        }
+
+
+def stack_features(samples: Sequence[Mapping[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    """A list of `FeatureSpec.build` results -> batched arrays (B, ...)."""
+    return {k: np.stack([s[k] for s in samples]) for k in samples[0]}

@@ -1,0 +1,81 @@
+"""Shared fixtures: small real artifacts made by our own code."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
+
+
+def synthetic_batch(config, batch_size: int = 4, seed: int = 0) -> dict:
+    """A random but well-formed training batch for `config` (torch tensors)."""
+    import torch
+
+    g = torch.Generator().manual_seed(seed)
+    t, a, m = config.num_waypoints, config.group_size("agent") + 2, config.group_size("map") + 1
+    b = batch_size
+    boxes = torch.cat(
+        [
+            torch.rand(b, a, 2, generator=g) * 40 - 10,
+            torch.full((b, a, 2), 5.0),
+            torch.ones(b, a, 1),
+            torch.zeros(b, a, 1),
+        ],
+        -1,
+    )
+    boxes[..., 3] = 2.0
+    batch = {
+        "images": torch.randint(
+            0,
+            256,
+            (b, config.image_history, config.image_height, config.image_width),
+            dtype=torch.uint8,
+            generator=g,
+        ),
+        "navi": torch.nn.functional.one_hot(
+            torch.randint(0, len(config.navi_classes), (b,), generator=g), len(config.navi_classes)
+        ).float(),
+        "ego_state": torch.randn(b, len(config.ego_state_fields), generator=g),
+        "target_index": torch.randint(0, config.vocab_size, (b,), generator=g),
+        "target_trajectory": torch.randn(b, t, 2, generator=g),
+        "conflict": torch.rand(b, config.vocab_size, generator=g) < 0.2,
+        "agent_boxes": boxes,
+        "agent_velocity": torch.randn(b, a, 2, generator=g),
+        "agent_future": torch.randn(b, a, t, 2, generator=g).cumsum(2),
+        "agent_future_valid": torch.ones(b, a, t, dtype=torch.bool),
+        "agent_valid": torch.rand(b, a, generator=g) < 0.6,
+        "map_points": torch.randn(b, m, config.map_points, 2, generator=g) * 10,
+        "map_classes": torch.randint(0, len(config.map_classes), (b, m), generator=g),
+        "map_valid": torch.rand(b, m, generator=g) < 0.7,
+    }
+    return batch
+
+
+def random_vocabulary(config, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    steps = np.arange(1, config.num_waypoints + 1) * config.dt
+    speed = rng.uniform(0, 30, (config.vocab_size, 1))
+    lateral = rng.uniform(-4, 4, (config.vocab_size, 1))
+    x = speed * steps
+    y = lateral * (steps / steps[-1]) ** 2
+    return np.stack([x, y], -1).astype(np.float32)
+
+
+@pytest.fixture
+def tiny():
+    from vadv2.models.config import tiny_config
+
+    return tiny_config()
+
+
+@pytest.fixture
+def tiny_model(tiny):
+    import torch
+
+    from vadv2.models.model import VADv2
+
+    torch.manual_seed(0)
+    return VADv2(tiny, torch.from_numpy(random_vocabulary(tiny))).eval()
