@@ -58,18 +58,23 @@ def collides(
     current heading over the 3 s horizon (highway-env agents barely turn in that time)."""
     if len(agent_boxes) == 0:
         return np.zeros(len(trajectories), dtype=bool)
+    agent_pos = (agent_boxes[:, None, :2] + agent_future).transpose(1, 0, 2)  # (T, A, 2)
+    # Boxes whose centres are further apart than their half-diagonals sum cannot touch: only the
+    # few close (trajectory, time, agent) triples go through the exact test.
+    reach = np.hypot(EGO_LENGTH, EGO_WIDTH) / 2 + np.hypot(agent_boxes[:, 2], agent_boxes[:, 3]) / 2  # (A,)
+    d2 = ((trajectories[:, :, None, :] - agent_pos[None]) ** 2).sum(-1)  # (N, T, A)
+    n, t, a = np.nonzero((d2 <= reach**2) & agent_future_valid.T[None])
+    if len(n) == 0:
+        return np.zeros(len(trajectories), dtype=bool)
     ego_h = trajectory_headings(trajectories)  # (N, T)
-    agent_pos = agent_boxes[:, None, :2] + agent_future  # (A, T, 2)
     agent_h = np.arctan2(agent_boxes[:, 5], agent_boxes[:, 4])  # (A,)
     hit = boxes_overlap(
-        trajectories[:, :, None, :],  # (N, T, 1, 2)
-        ego_h[:, :, None],
-        np.array([EGO_LENGTH, EGO_WIDTH]),
-        agent_pos[None].transpose(0, 2, 1, 3),  # (1, T, A, 2)
-        agent_h[None, None, :],
-        agent_boxes[None, None, :, 2:4],
-    )  # (N, T, A)
-    return (hit & agent_future_valid.T[None]).any(axis=(1, 2))
+        trajectories[n, t], ego_h[n, t], np.array([EGO_LENGTH, EGO_WIDTH]),
+        agent_pos[t, a], agent_h[a], agent_boxes[a, 2:4],
+    )  # fmt: skip
+    out = np.zeros(len(trajectories), dtype=bool)
+    out[n[hit]] = True
+    return out
 
 
 def off_road(trajectories: np.ndarray, centrelines: np.ndarray, reach: float) -> np.ndarray:

@@ -105,6 +105,34 @@ class FeatureSpec:
             raise FeatureError(field, "contains NaN or Inf")
         return vec
 
+    def build_batch(
+        self, images: np.ndarray, navi: np.ndarray, ego_state: np.ndarray
+    ) -> dict[str, np.ndarray]:
+        """Batched form of `build`: images (B, history, H, W) uint8, navi (B,) class indices,
+        ego_state (B, E) -> the model's batched inputs."""
+        images = np.asarray(images)
+        if images.dtype != np.uint8 or images.shape[1:] != self.image_shape:
+            raise FeatureError(
+                "images",
+                f"expected uint8 (B, {', '.join(map(str, self.image_shape))}), got {images.dtype} {list(images.shape)}",
+            )
+        navi = np.asarray(navi)
+        if (
+            navi.shape != images.shape[:1]
+            or navi.dtype.kind not in "iu"
+            or navi.min() < 0
+            or navi.max() >= len(self.navi_classes)
+        ):
+            raise FeatureError("navi", f"expected (B,) class indices in 0..{len(self.navi_classes) - 1}")
+        ego = np.asarray(ego_state, dtype=np.float32)
+        if ego.shape != (len(images), len(self.ego_state_fields)) or not np.isfinite(ego).all():
+            raise FeatureError(
+                "ego_state",
+                f"expected finite (B, {len(self.ego_state_fields)}) values {list(self.ego_state_fields)}",
+            )
+        one_hot = np.eye(len(self.navi_classes), dtype=np.float32)[navi]
+        return {"images": images, "navi": one_hot, "ego_state": ego}
+
     def build(self, images, navi, ego_state) -> dict[str, np.ndarray]:
         return {
             "images": self.images(images),

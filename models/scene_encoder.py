@@ -14,6 +14,7 @@ import torch
 from torch import nn
 
 from .config import VADv2Config
+from .decoder import CrossAttention, DecoderStage
 from .scene_tokens import SceneTokens
 
 # Head outputs are in units of POS_SCALE metres, so targets of tens of metres start near 1.
@@ -47,23 +48,33 @@ class ImageBackbone(nn.Module):
         return x.flatten(2).transpose(1, 2) + self.pos  # (B, h*w, D)
 
 
+class QueryLayer(nn.Module):
+    """Self-attention among the instance queries (so they can split the instances between them),
+    then a decoder stage reading the image tokens."""
+
+    def __init__(self, config: VADv2Config):
+        super().__init__()
+        self.self_attn = CrossAttention(config)
+        self.norm = nn.LayerNorm(config.d_model)
+        self.read = DecoderStage(config)
+
+    def forward(self, x: torch.Tensor, image_tokens: torch.Tensor, image_mask: torch.Tensor) -> torch.Tensor:
+        x = self.norm(x + self.self_attn(x, x, torch.ones(x.shape[:2], dtype=torch.bool, device=x.device)))
+        return self.read(x, image_tokens, image_mask)
+
+
 class QueryTokens(nn.Module):
     """Learned instance queries that read the image tokens (DETR-style decoder layers)."""
 
     def __init__(self, config: VADv2Config, num_queries: int):
         super().__init__()
         self.queries = nn.Parameter(torch.randn(1, num_queries, config.d_model) * 0.02)
-        self.layers = nn.ModuleList(
-            nn.TransformerDecoderLayer(
-                config.d_model, config.num_heads, config.ffn_dim, dropout=config.dropout, batch_first=True
-            )
-            for _ in range(config.scene_encoder_layers)
-        )
+        self.layers = nn.ModuleList(QueryLayer(config) for _ in range(config.scene_encoder_layers))
 
-    def forward(self, image_tokens: torch.Tensor) -> torch.Tensor:
+    def forward(self, image_tokens: torch.Tensor, image_mask: torch.Tensor) -> torch.Tensor:
         x = self.queries.expand(image_tokens.shape[0], -1, -1)  # (B, Q, D)
         for layer in self.layers:
-            x = layer(x, image_tokens)
+            x = layer(x, image_tokens, image_mask)
         return x
 
 
@@ -123,8 +134,9 @@ class SceneEncoder(nn.Module):
     def forward(self, images: torch.Tensor) -> tuple[SceneTokens, dict[str, torch.Tensor]]:
         """images (B, history, H, W) -> (scene tokens, scene-token predictions)."""
         image = self.backbone(images)
-        agent = self.agent_queries(image)
-        map_ = self.map_queries(image)
+        image_mask = torch.ones(image.shape[:2], dtype=torch.bool, device=image.device)
+        agent = self.agent_queries(image, image_mask)
+        map_ = self.map_queries(image, image_mask)
         tokens = {"map": map_, "agent": agent, "image": image}
         masks = {k: torch.ones(v.shape[:2], dtype=torch.bool, device=v.device) for k, v in tokens.items()}
         return SceneTokens(tokens, masks), {**self.agent_head(agent), **self.map_head(map_)}

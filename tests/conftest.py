@@ -79,3 +79,33 @@ def tiny_model(tiny):
 
     torch.manual_seed(0)
     return VADv2(tiny, torch.from_numpy(random_vocabulary(tiny))).eval()
+
+
+@pytest.fixture(scope="session")
+def tiny_data(tmp_path_factory):
+    """Real highway-env demonstrations at the tiny sensor size (vadv2-data --tiny)."""
+    from vadv2.models.data.generate import main as generate
+
+    out = tmp_path_factory.mktemp("demos")
+    rc = generate(["--out", str(out), "--tiny", "--train-episodes", "6", "--val-episodes", "2", "--test-episodes", "2",
+                   "--duration", "15", "--workers", "2", "--scenes", "highway-2lane,merge"])  # fmt: skip
+    assert rc == 0
+    return out
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tiny_data, tmp_path_factory):
+    """A tiny VADv2 trained for a few dozen steps by vadv2-train: the checkpoint the exporter and
+    service tests use."""
+    from vadv2.models.train import main as train
+
+    out = tmp_path_factory.mktemp("run")
+    rc = train(["--data", str(tiny_data), "--out", str(out), "--tiny", "--epochs", "4", "--batch-size", "16",
+                "--warmup-steps", "5", "--lr", "2e-3", "--val-samples", "64"])  # fmt: skip
+    assert rc == 0
+    return out
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(tiny_run):
+    return tiny_run / "best.pt"

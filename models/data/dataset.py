@@ -1,0 +1,107 @@
+"""Demonstration shards -> training batches.
+
+A split is loaded whole into memory (frames are small grayscale images) and batches are cut by
+vectorised indexing, nanoGPT style, rather than a per-item DataLoader: on 2 cores the Python cost
+of per-sample collation would rival the model's.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..conflict import conflict_labels
+from ..features import FeatureSpec
+from ..vocabulary import best_match
+from .highway import MAP_AHEAD
+from .generate import SAMPLE_KEYS
+
+log = logging.getLogger(__name__)
+
+CONFLICT_KEYS = ("agent_boxes", "agent_future", "agent_future_valid", "agent_valid", "map_points", "map_classes", "map_valid")
+SCENE_TARGET_KEYS = (*CONFLICT_KEYS, "agent_velocity")
+
+
+@dataclass
+class DemoSplit:
+    frames: np.ndarray  # (F, H, W) uint8, every frame of every episode in the split
+    arrays: dict[str, np.ndarray]  # SAMPLE_KEYS + episode_seed, scene; frame_index indexes `frames`
+
+    def __len__(self) -> int:
+        return len(self.arrays["frame_index"])
+
+    def images(self, index: np.ndarray, history: int) -> np.ndarray:
+        """(B,) sample indices -> (B, history, H, W) sensor stacks, oldest frame first."""
+        offsets = np.arange(-history + 1, 1)
+        return self.frames[self.arrays["frame_index"][index][:, None] + offsets]
+
+    def subset(self, index: np.ndarray) -> DemoSplit:
+        return DemoSplit(self.frames, {k: v[index] for k, v in self.arrays.items()})
+
+
+def load_split(folder: str | Path, split: str) -> DemoSplit:
+    folder = Path(folder)
+    manifest_path = folder / "manifest.json"
+    if not manifest_path.exists():
+        raise FileNotFoundError(f"{manifest_path} not found: run vadv2-data first")
+    manifest = json.loads(manifest_path.read_text())
+    names = sorted(n for n, s in manifest["shards"].items() if s["split"] == split and s["path"])
+    if not names:
+        raise ValueError(f"no {split!r} shards in {folder}")
+    frames, arrays, offset = [], {k: [] for k in (*SAMPLE_KEYS, "episode_seed", "scene")}, 0
+    for name in names:
+        with np.load(folder / name, allow_pickle=False) as shard:
+            for k in arrays:
+                arrays[k].append(shard[k] + offset if k == "frame_index" else shard[k])
+            frames.append(shard["frames"])
+            offset += len(shard["frames"])
+    return DemoSplit(np.concatenate(frames), {k: np.concatenate(v) for k, v in arrays.items()})
+
+
+def _labels_chunk(vocabulary: np.ndarray, arrays: dict[str, np.ndarray]) -> np.ndarray:
+    out = np.empty((len(arrays["agent_boxes"]), len(vocabulary)), dtype=bool)
+    for i in range(len(out)):
+        out[i] = conflict_labels(vocabulary, *(arrays[k][i] for k in CONFLICT_KEYS), reach=MAP_AHEAD)
+    return out
+
+
+def compute_targets(split: DemoSplit, vocabulary: np.ndarray, workers: int = 2) -> dict[str, np.ndarray]:
+    """Best-match index (S,) and conflict labels packed as bits (S, ceil(N/8)) for a split."""
+    target_index = best_match(split.arrays["trajectory"], vocabulary)
+    chunks = np.array_split(np.arange(len(split)), max(workers * 8, 1))
+    jobs = [{k: split.arrays[k][c] for k in CONFLICT_KEYS} for c in chunks if len(c)]
+    if workers > 1:
+        with ProcessPoolExecutor(workers) as pool:
+            parts = list(pool.map(_labels_chunk, [vocabulary] * len(jobs), jobs))
+    else:
+        parts = [_labels_chunk(vocabulary, j) for j in jobs]
+    return {"target_index": target_index, "conflict_bits": np.packbits(np.concatenate(parts), axis=1)}
+
+
+class BatchMaker:
+    """Cuts torch batches from a split; the feature builder checks and encodes the inputs exactly
+    as the service does."""
+
+    def __init__(self, split: DemoSplit, targets: dict[str, np.ndarray], spec: FeatureSpec, vocab_size: int):
+        self.split, self.targets, self.spec, self.vocab_size = split, targets, spec, vocab_size
+
+    def __call__(self, index: np.ndarray) -> dict:
+        import torch
+
+        a = self.split.arrays
+        features = self.spec.build_batch(self.split.images(index, self.spec.image_history), a["navi"][index], a["ego_state"][index])
+        batch = {k: torch.from_numpy(v) for k, v in features.items()}
+        conflict = np.unpackbits(self.targets["conflict_bits"][index], axis=1, count=self.vocab_size).astype(bool)
+        batch.update(
+            target_index=torch.from_numpy(self.targets["target_index"][index]),
+            target_trajectory=torch.from_numpy(a["trajectory"][index]),
+            conflict=torch.from_numpy(conflict),
+        )
+        for k in SCENE_TARGET_KEYS:
+            batch[k] = torch.from_numpy(a[k][index])
+        return batch

@@ -1,0 +1,175 @@
+"""`vadv2-eval open-loop`: the paper's open-loop metrics on the test seeds.
+
+    vadv2-eval open-loop runs/vadv2/best.pt --baseline runs/det/best.pt --out report.json
+
+For each checkpoint: L2 and collision rate at 1 s / 2 s / 3 s of the top-1 plan, and, for the
+probabilistic planner, the calibration of its top-1 probability: the event is "the top-1 entry is
+the demonstration's best-matching vocabulary entry", which is exactly what p(a) is trained to
+predict. A picture shows one scene with the top-K trajectories coloured by probability.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .checkpoint import CheckpointError, load_checkpoint
+from .config import VADv2Config
+from .data.dataset import DemoSplit, load_split
+from .features import FeatureSpec
+from .metrics import calibration, collision_at, l2_at
+from .model import VADv2
+from .vocabulary import best_match
+
+log = logging.getLogger("vadv2.eval")
+
+
+@torch.no_grad()
+def predict(model: VADv2, split: DemoSplit, batch_size: int = 64, top_k: int = 5) -> dict[str, np.ndarray]:
+    """Top-K plans (S, K, T, 2), their probabilities (S, K) and indices (S, K) over a split."""
+    config = model.config
+    spec = FeatureSpec.from_config(config)
+    trajs, probs, idxs = [], [], []
+    for start in range(0, len(split), batch_size):
+        index = np.arange(start, min(start + batch_size, len(split)))
+        a = split.arrays
+        f = spec.build_batch(
+            split.images(index, config.image_history), a["navi"][index], a["ego_state"][index]
+        )
+        out, _ = model(
+            torch.from_numpy(f["images"]), torch.from_numpy(f["navi"]), torch.from_numpy(f["ego_state"])
+        )
+        if out.logits is None:
+            trajs.append(out.trajectory[:, None].numpy())
+            probs.append(np.ones((len(index), 1), np.float32))
+            idxs.append(np.full((len(index), 1), -1))
+        else:
+            p, i = out.logits.softmax(-1).topk(top_k, dim=-1)
+            trajs.append(model.vocabulary[i].numpy())
+            probs.append(p.numpy())
+            idxs.append(i.numpy())
+    return {
+        "trajectories": np.concatenate(trajs),
+        "probabilities": np.concatenate(probs),
+        "indices": np.concatenate(idxs),
+    }
+
+
+def evaluate(model: VADv2, split: DemoSplit) -> tuple[dict, dict[str, np.ndarray]]:
+    config: VADv2Config = model.config
+    pred = predict(model, split)
+    top1 = pred["trajectories"][:, 0]
+    report = {"planner": config.planner, "samples": len(split)}
+    report.update(l2_at(top1, split.arrays["trajectory"], config.dt))
+    report.update(collision_at(top1, split.arrays, config.dt))
+    if config.planner == "probabilistic":
+        target = best_match(split.arrays["trajectory"], model.vocabulary.numpy())
+        report["calibration"] = calibration(pred["probabilities"][:, 0], pred["indices"][:, 0] == target)
+        report["oracle"] = l2_at(model.vocabulary.numpy()[target], split.arrays["trajectory"], config.dt)
+    return report, pred
+
+
+def draw_scene(
+    path: Path, split: DemoSplit, i: int, pred: dict[str, np.ndarray], config: VADv2Config, title: str
+) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    frame = split.images(np.array([i]), config.image_history)[0, -1]
+    w, h, s = config.image_width, config.image_height, config.image_scale
+    extent = (-0.25 * w / s, 0.75 * w / s, -0.5 * h / s, 0.5 * h / s)  # ego at 25 % of the width, mid-height
+    fig, ax = plt.subplots(figsize=(9, 3.4), dpi=110)
+    ax.imshow(frame, cmap="gray", extent=extent, vmin=0, vmax=255)
+    probs = pred["probabilities"][i]
+    cmap = plt.get_cmap("plasma")
+    for k in np.argsort(probs):  # most probable drawn last, on top
+        traj = np.concatenate([[[0.0, 0.0]], pred["trajectories"][i, k]])
+        c = cmap(probs[k] / max(probs.max(), 1e-9))
+        ax.plot(traj[:, 0], traj[:, 1], "-o", color=c, lw=2, ms=3, label=f"p={probs[k]:.2f}")
+    gt = np.concatenate([[[0.0, 0.0]], split.arrays["trajectory"][i]])
+    ax.plot(gt[:, 0], gt[:, 1], "--", color="lime", lw=1.5, label="expert")
+    ax.set(xlim=extent[:2], ylim=extent[2:], xlabel="x forward (m)", ylabel="y left (m)", title=title)
+    ax.legend(loc="upper right", fontsize=7, ncol=3)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def open_loop(args) -> int:
+    try:
+        split = load_split(args.data, args.split)
+        models = {"vadv2": load_checkpoint(args.checkpoint)[0]}
+        if args.baseline:
+            models["deterministic"] = load_checkpoint(args.baseline)[0]
+    except (CheckpointError, FileNotFoundError, ValueError) as exc:
+        print(f"vadv2-eval: error: {exc}", file=sys.stderr)  # noqa: T201
+        return 2
+    if args.max_samples:
+        split = split.subset(np.arange(min(args.max_samples, len(split))))
+    report = {
+        "split": args.split,
+        "data": str(args.data),
+        "checkpoints": {"vadv2": str(args.checkpoint), "deterministic": args.baseline},
+    }
+    preds = {}
+    for name, model in models.items():
+        log.info("evaluating %s on %d %s samples", name, len(split), args.split)
+        report[name], preds[name] = evaluate(model, split)
+    if "deterministic" in report:
+        p, d = report["vadv2"], report["deterministic"]
+        report["targets"] = {
+            "collision_3s_not_above_deterministic": p["collision_3s"] <= d["collision_3s"],
+            "l2_3s_within_1.1x_deterministic": p["l2_3s"] <= 1.1 * d["l2_3s"],
+            "ece_at_most_0.05": p.get("calibration", {}).get("ece", 1.0) <= 0.05,
+        }
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(report, indent=2) + "\n")
+    if args.picture:
+        # The scene where the planner is least sure: where a distribution says most.
+        i = int(np.argmin(preds["vadv2"]["probabilities"][:, 0]))
+        draw_scene(
+            Path(args.picture),
+            split,
+            i,
+            preds["vadv2"],
+            models["vadv2"].config,
+            f"VADv2 top-5, {args.split} sample {i}",
+        )
+    log.info(
+        "wrote %s: %s",
+        out,
+        json.dumps({k: v for k, v in report["vadv2"].items() if k.startswith(("l2", "coll"))}),
+    )
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="vadv2-eval", description="Evaluate VADv2 checkpoints.")
+    sub = parser.add_subparsers(dest="command", required=True)
+    ol = sub.add_parser("open-loop", help="L2 / collision at 1-3 s and top-1 calibration on the test seeds")
+    ol.add_argument("checkpoint", help="the VADv2 checkpoint (.pt)")
+    ol.add_argument("--baseline", help="a deterministic-planner checkpoint to report beside it")
+    ol.add_argument("--data", default="data/demos", help="vadv2-data folder (default data/demos)")
+    ol.add_argument(
+        "--split", default="test", choices=["train", "val", "test"], help="split to evaluate (default test)"
+    )
+    ol.add_argument("--max-samples", type=int, default=0, help="evaluate only the first N samples (0: all)")
+    ol.add_argument("--out", default="report.json", help="JSON report path")
+    ol.add_argument("--picture", help="PNG of one scene with the top-K trajectories coloured by probability")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+    torch.set_num_threads(max(torch.get_num_threads(), 1))
+    return open_loop(args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

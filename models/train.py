@@ -1,0 +1,327 @@
+"""`vadv2-train`: build the vocabulary, label conflicts, and train VADv2 end to end.
+
+    vadv2-train --data data/demos --out runs/vadv2            # the default model
+    vadv2-train --data data/demos --out runs/det --planner deterministic
+    torchrun --nproc-per-node 2 -m vadv2.models.train ...     # DDP (gloo on CPU, nccl on GPU)
+
+Resumable: every epoch writes `last.pt` (the checkpoint format) and `resume.pt` (optimizer and
+schedule state); `--resume` continues from them. `best.pt` keeps the lowest validation loss.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import hashlib
+import json
+import logging
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from tqdm import tqdm
+
+from .checkpoint import load_checkpoint, save_checkpoint
+from .config import VADv2Config, tiny_config
+from .data.dataset import BatchMaker, DemoSplit, compute_targets, load_split
+from .features import FeatureSpec
+from .losses import sample_vocab_subset, vadv2_loss
+from .metrics import collision_at, l2_at
+from .model import VADv2
+from .vocabulary import build_vocabulary, discretization_error, load_vocabulary, save_vocabulary
+
+log = logging.getLogger("vadv2.train")
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(
+        prog="vadv2-train",
+        description="Train VADv2 (or the deterministic baseline) on vadv2-data demonstrations.",
+    )
+    p.add_argument("--data", default="data/demos", help="folder written by vadv2-data (default data/demos)")
+    p.add_argument("--out", default="runs/vadv2", help="run folder for checkpoints, vocabulary and logs")
+    p.add_argument(
+        "--planner",
+        choices=["probabilistic", "deterministic"],
+        default="probabilistic",
+        help="VADv2 or the regression ablation",
+    )
+    p.add_argument(
+        "--vocabulary",
+        help="reuse this vocabulary .npy (e.g. the probabilistic run's) instead of building one",
+    )
+    p.add_argument("--tiny", action="store_true", help="the tiny test configuration (CI)")
+    p.add_argument("--vocab-size", type=int, help="override N")
+    p.add_argument("--epochs", type=int, default=8, help="passes over the training split (default 8)")
+    p.add_argument(
+        "--max-steps", type=int, default=0, help="stop after this many optimizer steps in all (0: no limit)"
+    )
+    p.add_argument("--batch-size", type=int, default=64, help="samples per step per process (default 64)")
+    p.add_argument("--lr", type=float, default=5e-4, help="peak AdamW learning rate (default 5e-4)")
+    p.add_argument("--weight-decay", type=float, default=0.01, help="AdamW weight decay (default 0.01)")
+    p.add_argument(
+        "--warmup-steps",
+        type=int,
+        default=200,
+        help="linear warm-up steps before the cosine decay (default 200)",
+    )
+    p.add_argument(
+        "--precision",
+        choices=["bf16", "fp32"],
+        default="bf16",
+        help="autocast precision for the forward pass (default bf16)",
+    )
+    p.add_argument(
+        "--val-samples", type=int, default=2000, help="validation samples evaluated each epoch (default 2000)"
+    )
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--threads", type=int, default=0, help="torch threads per process (0: cores / processes)")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt and OUT/resume.pt")
+    return p.parse_args(argv)
+
+
+def setup_distributed() -> tuple[int, int, torch.device]:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world == 1:
+        return 0, 1, torch.device("cpu")
+    backend = "nccl" if torch.cuda.is_available() else "gloo"
+    dist.init_process_group(backend)
+    rank = dist.get_rank()
+    device = (
+        torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+        if backend == "nccl"
+        else torch.device("cpu")
+    )
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
+    return rank, world, device
+
+
+def prepare_vocabulary(args, config: VADv2Config, train: DemoSplit, out: Path) -> np.ndarray:
+    """FTS vocabulary from the training demonstrations, with k-means' discretisation error
+    beside it (the paper's sampling table). Cached in the run folder."""
+    path = out / "vocabulary.npy"
+    if args.vocabulary:
+        vocab, _ = load_vocabulary(args.vocabulary)
+        if path.resolve() != Path(args.vocabulary).resolve():
+            save_vocabulary(path, vocab, config.dt, {"method": "reused", "source": str(args.vocabulary)})
+        return vocab
+    if path.exists():
+        return load_vocabulary(path)[0]
+    actions = train.arrays["trajectory"]
+    start = time.perf_counter()
+    vocab = build_vocabulary(actions, config.vocab_size, "fts", seed=args.seed)
+    fts_seconds = time.perf_counter() - start
+    kmeans = build_vocabulary(actions, config.vocab_size, "kmeans", seed=args.seed)
+    report = {
+        "fts": discretization_error(actions, vocab),
+        "kmeans": discretization_error(actions, kmeans),
+        "fts_seconds": fts_seconds,
+    }
+    save_vocabulary(
+        path, vocab, config.dt, {"method": "fts", "seed": args.seed, "source": args.data, "report": report}
+    )
+    log.info("vocabulary: FTS avg/max L2 %.3f/%.3f m, k-means %.3f/%.3f m", report["fts"]["avg_l2"], report["fts"]["max_l2"],
+             report["kmeans"]["avg_l2"], report["kmeans"]["max_l2"])  # fmt: skip
+    return vocab
+
+
+def prepare_targets(split: DemoSplit, vocab: np.ndarray, path: Path, workers: int) -> dict[str, np.ndarray]:
+    key = hashlib.sha256(vocab.tobytes() + split.arrays["trajectory"].tobytes()).hexdigest()[:16]
+    if path.exists():
+        with np.load(path) as cached:
+            if str(cached["key"]) == key:
+                return {k: cached[k] for k in ("target_index", "conflict_bits")}
+    start = time.perf_counter()
+    targets = compute_targets(split, vocab, workers)
+    np.savez(path, key=key, **targets)
+    log.info("conflict labels for %d samples in %.0f s -> %s", len(split), time.perf_counter() - start, path)
+    return targets
+
+
+def lr_at(step: int, total: int, args) -> float:
+    if step < args.warmup_steps:
+        return args.lr * (step + 1) / args.warmup_steps
+    progress = (step - args.warmup_steps) / max(total - args.warmup_steps, 1)
+    return args.lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(progress, 1.0))))
+
+
+def autocast(args, device: torch.device):
+    if args.precision == "bf16":
+        return torch.autocast(device.type, dtype=torch.bfloat16)
+    return contextlib.nullcontext()
+
+
+@torch.no_grad()
+def validate(
+    model: VADv2, make: BatchMaker, split: DemoSplit, index: np.ndarray, args, device
+) -> dict[str, float]:
+    """Validation losses (whole vocabulary scored) and open-loop top-1 metrics."""
+    model.eval()
+    config = model.config
+    sums: dict[str, float] = {}
+    plans = []
+    for start in range(0, len(index), args.batch_size):
+        batch = {k: v.to(device) for k, v in make(index[start : start + args.batch_size]).items()}
+        with autocast(args, device):
+            out, pred = model(batch["images"], batch["navi"], batch["ego_state"])
+        out.logits = None if out.logits is None else out.logits.float()
+        out.trajectory = None if out.trajectory is None else out.trajectory.float()
+        pred = {k: v.float() for k, v in pred.items()}
+        parts = vadv2_loss(config, out, pred, batch, batch["target_index"], None)
+        for k, v in parts.items():
+            sums[k] = sums.get(k, 0.0) + float(v) * len(batch["images"])
+        plans.append(
+            (model.vocabulary[out.logits.argmax(-1)] if out.logits is not None else out.trajectory)
+            .cpu()
+            .numpy()
+        )
+    model.train()
+    metrics = {f"val_{k}": v / len(index) for k, v in sums.items()}
+    pred_traj = np.concatenate(plans)
+    sub = split.subset(index)
+    metrics.update(l2_at(pred_traj, sub.arrays["trajectory"], config.dt))
+    metrics.update(collision_at(pred_traj, sub.arrays, config.dt))
+    return metrics
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    rank, world, device = setup_distributed()
+    logging.basicConfig(
+        level=logging.INFO if rank == 0 else logging.WARNING, format="%(asctime)s %(levelname)s %(message)s"
+    )
+    torch.set_num_threads(args.threads or max((os.cpu_count() or 2) // world, 1))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        train, val = load_split(args.data, "train"), load_split(args.data, "val")
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"vadv2-train: error: {exc}", file=sys.stderr)  # noqa: T201
+        return 2
+
+    config = tiny_config() if args.tiny else VADv2Config()
+    config = config.replace(
+        planner=args.planner, **({"vocab_size": args.vocab_size} if args.vocab_size else {})
+    )
+    spec = FeatureSpec.from_config(config)
+    if train.frames.shape[1:] != (config.image_height, config.image_width):
+        print(f"vadv2-train: error: data frames are {train.frames.shape[1:]}, the config expects "  # noqa: T201
+              f"{(config.image_height, config.image_width)} (use --tiny for data made with vadv2-data --tiny)", file=sys.stderr)  # fmt: skip
+        return 2
+    # Rank 0 builds the vocabulary and labels; the others wait and read the cached files.
+    if rank == 0:
+        vocab = prepare_vocabulary(args, config, train, out)
+        train_targets = prepare_targets(train, vocab, out / "targets-train.npz", workers=os.cpu_count() or 1)
+        val_targets = prepare_targets(val, vocab, out / "targets-val.npz", workers=os.cpu_count() or 1)
+    if world > 1:
+        dist.barrier()
+    if rank != 0:
+        vocab = load_vocabulary(out / "vocabulary.npy")[0]
+        train_targets = prepare_targets(train, vocab, out / "targets-train.npz", 1)
+        val_targets = prepare_targets(val, vocab, out / "targets-val.npz", 1)
+
+    torch.manual_seed(args.seed)
+    model = VADv2(config, torch.from_numpy(vocab)).to(device).train()
+    optimizer = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+    steps_per_epoch = len(train) // (args.batch_size * world)
+    total_steps = (
+        steps_per_epoch * args.epochs
+        if not args.max_steps
+        else min(args.max_steps, steps_per_epoch * args.epochs)
+    )
+    start_epoch, step, history, best = 0, 0, [], float("inf")
+    if args.resume and (out / "resume.pt").exists():
+        resumed, _ = load_checkpoint(out / "last.pt")
+        model.load_state_dict(resumed.state_dict())
+        state = torch.load(out / "resume.pt", weights_only=True)
+        optimizer.load_state_dict(state["optimizer"])
+        start_epoch, step, best = int(state["epoch"]) + 1, int(state["step"]), float(state["best"])
+        history = json.loads(state["history"])
+        log.info("resumed at epoch %d, step %d", start_epoch, step)
+    ddp = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
+
+    make_train = BatchMaker(train, train_targets, spec, config.vocab_size)
+    make_val = BatchMaker(val, val_targets, spec, config.vocab_size)
+    val_index = np.random.default_rng(0).permutation(len(val))[: args.val_samples]
+    generator = torch.Generator().manual_seed(args.seed + 1000 * rank)
+    log.info("%d train / %d val samples, %d params, %d steps per epoch x %d processes",
+             len(train), len(val), sum(p.numel() for p in model.parameters()), steps_per_epoch, world)  # fmt: skip
+    for epoch in range(start_epoch, args.epochs):
+        if step >= total_steps:
+            break
+        perm = np.random.default_rng(args.seed + epoch).permutation(len(train))
+        mine = perm[rank * steps_per_epoch * args.batch_size : (rank + 1) * steps_per_epoch * args.batch_size]
+        bar = tqdm(range(steps_per_epoch), desc=f"epoch {epoch}", disable=rank != 0, mininterval=5)
+        running: dict[str, float] = {}
+        t0 = time.perf_counter()
+        for i in bar:
+            if step >= total_steps:
+                break
+            batch = {
+                k: v.to(device)
+                for k, v in make_train(mine[i * args.batch_size : (i + 1) * args.batch_size]).items()
+            }
+            vocab_index, local = sample_vocab_subset(
+                batch["target_index"].cpu(), config.vocab_size, config.train_vocab_subset, generator
+            )
+            vocab_index = None if vocab_index is None else vocab_index.to(device)
+            with autocast(args, device):
+                out_, pred = ddp(batch["images"], batch["navi"], batch["ego_state"], vocab_index)
+            out_.logits = None if out_.logits is None else out_.logits.float()
+            out_.trajectory = None if out_.trajectory is None else out_.trajectory.float()
+            parts = vadv2_loss(
+                config, out_, {k: v.float() for k, v in pred.items()}, batch, local.to(device), vocab_index
+            )
+            for g in optimizer.param_groups:
+                g["lr"] = lr_at(step, total_steps, args)
+            optimizer.zero_grad(set_to_none=True)
+            parts["total"].backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
+            optimizer.step()
+            step += 1
+            for k, v in parts.items():
+                v = float(v.detach())
+                running[k] = 0.98 * running.get(k, v) + 0.02 * v
+            bar.set_postfix({k: f"{v:.3f}" for k, v in running.items()})
+        if rank == 0:
+            metrics = validate(model, make_val, val, val_index, args, device)
+            metrics.update(
+                epoch=epoch,
+                step=step,
+                train_seconds=time.perf_counter() - t0,
+                **{f"train_{k}": v for k, v in running.items()},
+            )
+            history.append(metrics)
+            log.info("epoch %d: %s", epoch, json.dumps({k: round(v, 4) for k, v in metrics.items()}))
+            provenance = {
+                "data": str(args.data),
+                "data_manifest_sha256": hashlib.sha256(
+                    (Path(args.data) / "manifest.json").read_bytes()
+                ).hexdigest(),
+                "seed": args.seed,
+                "args": vars(args),
+                "world_size": world,
+                "metrics": metrics,
+                "history": history,
+            }
+            save_checkpoint(out / "last.pt", model, provenance)
+            if metrics["val_total"] < best:
+                best = metrics["val_total"]
+                save_checkpoint(out / "best.pt", model, provenance)
+            torch.save({"optimizer": optimizer.state_dict(), "epoch": epoch, "step": step, "best": best, "history": json.dumps(history)},
+                       out / "resume.pt")  # fmt: skip
+        if world > 1:
+            dist.barrier()
+    if world > 1:
+        dist.destroy_process_group()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,75 @@
+import json
+import os
+import subprocess
+import sys
+
+import torch
+
+from vadv2.models.checkpoint import load_checkpoint
+from vadv2.models.evaluate import main as evaluate
+from vadv2.models.vocabulary import load_vocabulary
+
+
+def test_training_learns_and_records_provenance(tiny_run):
+    model, provenance = load_checkpoint(tiny_run / "last.pt")
+    history = provenance["history"]
+    assert len(history) == 4
+    assert history[-1]["val_distribution"] < history[0]["val_distribution"]
+    assert provenance["seed"] == 0 and provenance["data_manifest_sha256"]
+    vocab, meta = load_vocabulary(tiny_run / "vocabulary.npy")
+    assert torch.equal(model.vocabulary, torch.from_numpy(vocab))
+    report = meta["report"]
+    assert report["fts"]["avg_l2"] >= 0 and "kmeans" in report
+
+
+def test_resume_continues_from_last_epoch(tiny_data, tiny_run, tmp_path):
+    from vadv2.models.train import main as train
+
+    args = [
+        "--data",
+        str(tiny_data),
+        "--out",
+        str(tmp_path),
+        "--tiny",
+        "--batch-size",
+        "16",
+        "--val-samples",
+        "16",
+    ]
+    assert train([*args, "--epochs", "1"]) == 0
+    assert train([*args, "--epochs", "2", "--resume"]) == 0
+    history = load_checkpoint(tmp_path / "last.pt")[1]["history"]
+    assert [h["epoch"] for h in history] == [0, 1]
+
+
+def test_torchrun_ddp_two_processes(tiny_data, tmp_path):
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29531", "-m", "vadv2.models.train",
+           "--data", str(tiny_data), "--out", str(tmp_path), "--tiny", "--epochs", "1", "--max-steps", "3", "--batch-size", "8",
+           "--val-samples", "16"]  # fmt: skip
+    result = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-3000:]
+    _, provenance = load_checkpoint(tmp_path / "last.pt")
+    assert provenance["world_size"] == 2 and provenance["history"][0]["step"] == 3
+
+
+def test_open_loop_report(tiny_data, tiny_run, tmp_path):
+    out = tmp_path / "report.json"
+    picture = tmp_path / "scene.png"
+    assert evaluate(["open-loop", str(tiny_run / "best.pt"), "--baseline", str(tiny_run / "best.pt"), "--data", str(tiny_data),
+                     "--out", str(out), "--picture", str(picture)]) == 0  # fmt: skip
+    report = json.loads(out.read_text())
+    for key in ("l2_1s", "l2_2s", "l2_3s", "collision_1s", "collision_3s"):
+        assert report["vadv2"][key] >= 0
+    assert set(report["targets"]) == {
+        "collision_3s_not_above_deterministic",
+        "l2_3s_within_1.1x_deterministic",
+        "ece_at_most_0.05",
+    }
+    # The same checkpoint as its own baseline meets the comparative targets exactly.
+    assert (
+        report["targets"]["collision_3s_not_above_deterministic"]
+        and report["targets"]["l2_3s_within_1.1x_deterministic"]
+    )
+    assert 0 <= report["vadv2"]["calibration"]["ece"] <= 1
+    assert picture.stat().st_size > 1000
