@@ -31,15 +31,19 @@ class CrossAttention(nn.Module):
         self.null_kv = nn.Parameter(torch.zeros(1, 1, d))
 
     def forward(self, x: torch.Tensor, tokens: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """x (B, N, D) queries; tokens (B, M, D); mask (B, M) True = valid. Returns (B, N, D).
-        Dynamic: B, N, M."""
-        b, n, d = x.shape
+        """x (B, N, D) queries, or (N, D) shared by the whole batch; tokens (B, M, D); mask (B, M)
+        True = valid. Returns (B, N, D). Dynamic: B, N, M.
+
+        Shared queries are projected once, not once per batch element: for the vocabulary this
+        makes the first stage's query projection a function of constants only, which export folds."""
+        b, d = tokens.shape[0], tokens.shape[2]
+        n = x.shape[-2]
         h, dh = self.num_heads, d // self.num_heads
         tokens = torch.cat([self.null_kv.expand(b, 1, d), tokens], dim=1)  # (B, 1+M, D)
         valid = torch.cat([torch.ones_like(mask[:, :1]), mask], dim=1)  # (B, 1+M)
-        q = self.q(x).view(b, n, h, dh).transpose(1, 2)  # (B, H, N, dh)
+        q = self.q(x).view(*x.shape[:-2], n, h, dh).transpose(-2, -3)  # (B, H, N, dh) or (H, N, dh)
         k, v = self.kv(tokens).view(b, -1, 2, h, dh).permute(2, 0, 3, 1, 4)  # 2 x (B, H, 1+M, dh)
-        scores = q @ k.transpose(-1, -2) / math.sqrt(dh)  # (B, H, N, 1+M)
+        scores = q @ k.transpose(-1, -2) / math.sqrt(dh)  # (B, H, N, 1+M), broadcast over B if shared
         scores = scores.masked_fill(~valid[:, None, None, :], float("-inf"))
         attn = scores.softmax(dim=-1) @ v  # (B, H, N, dh)
         return self.out(attn.transpose(1, 2).reshape(b, n, d))  # (B, N, D)
@@ -71,7 +75,7 @@ class CascadedPlanningDecoder(nn.Module):
         )
 
     def forward(self, queries: torch.Tensor, scene: SceneTokens) -> torch.Tensor:
-        """queries (B, N, D) -> (B, N, D)."""
+        """queries (B, N, D), or (N, D) shared by the batch -> (B, N, D)."""
         x = queries
         for i, stage in enumerate(self.stages):
             name = self.group_order[i % len(self.group_order)]

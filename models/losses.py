@@ -38,13 +38,17 @@ def conflict_loss(logits: torch.Tensor, conflict: torch.Tensor, target: torch.Te
 
 def sample_vocab_subset(
     target: torch.Tensor, vocab_size: int, subset: int, generator: torch.Generator | None = None
-) -> tuple[torch.Tensor | None, torch.Tensor]:
-    """Vocabulary entries to score this batch: every target plus random others, `subset` in all.
+) -> tuple[torch.Tensor | None, torch.Tensor, torch.Tensor | None]:
+    """Vocabulary entries to score this batch: every target plus uniformly drawn others, `subset`
+    in all.
 
-    Returns (vocab_index (S,), target positions within it (B,)); (None, target) when the whole
-    vocabulary is scored."""
+    Returns (vocab_index (S,), target positions within it (B,), logit correction (S,)). The
+    correction is the sampled-softmax log(1/q) term: 0 for the targets (always included) and
+    log((N - u) / (S - u)) for the u-less-S drawn entries, so the softmax over the subset estimates
+    the softmax over all N that inference uses, and the top-1 probability stays calibrated.
+    Returns (None, target, None) when the whole vocabulary is scored."""
     if subset <= 0 or subset >= vocab_size:
-        return None, target
+        return None, target, None
     targets = torch.unique(target)
     rest = torch.ones(vocab_size, dtype=torch.bool)
     rest[targets] = False
@@ -53,7 +57,10 @@ def sample_vocab_subset(
     picked = pool[torch.randperm(len(pool), generator=generator)[:extra]]
     index = torch.cat([targets, picked])
     local = torch.searchsorted(targets, target)  # targets are sorted and come first in `index`
-    return index, local
+    correction = torch.zeros(len(index))
+    if extra:
+        correction[len(targets) :] = float(torch.log(torch.tensor(len(pool) / extra)))
+    return index, local, correction
 
 
 def sigmoid_focal_loss(
@@ -150,14 +157,17 @@ def vadv2_loss(
     batch: dict[str, torch.Tensor],
     local_target: torch.Tensor,
     vocab_index: torch.Tensor | None,
+    correction: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
-    """All loss parts and their weighted total. For the deterministic planner the distribution
+    """All loss parts and their weighted total. `vocab_index` / `correction` come from
+    `sample_vocab_subset` when a subset was scored. For the deterministic planner the distribution
     and conflict terms are replaced by an L1 regression to the demonstrated trajectory."""
     parts: dict[str, torch.Tensor] = {}
     if output.logits is not None:
         conflict = batch["conflict"] if vocab_index is None else batch["conflict"][:, vocab_index]
-        parts["distribution"] = distribution_loss(output.logits, local_target)
-        parts["conflict"] = config.conflict_weight * conflict_loss(output.logits, conflict, local_target)
+        logits = output.logits if correction is None else output.logits + correction.to(output.logits.device)
+        parts["distribution"] = distribution_loss(logits, local_target)
+        parts["conflict"] = config.conflict_weight * conflict_loss(logits, conflict, local_target)
     else:
         parts["regression"] = F.l1_loss(output.trajectory, batch["target_trajectory"])
     parts["agent"] = config.agent_weight * agent_token_loss(predictions, batch)

@@ -38,7 +38,7 @@ class ProbabilisticPlanner(nn.Module):
         super().__init__()
         self.config = config
         self.register_buffer("vocabulary", vocabulary.float().clone())  # (N, T, 2)
-        self.planning_token = PlanningTokenEncoder(config)
+        self.planning_token = PlanningTokenEncoder(config, self.vocabulary)
         self.decoder = CascadedPlanningDecoder(config)
         self.navi = NaviEncoder(config)
         self.ego_state = EgoStateEncoder(config)
@@ -48,11 +48,8 @@ class ProbabilisticPlanner(nn.Module):
     def score_tokens(
         self, planning_tokens: torch.Tensor, scene: SceneTokens, navi: torch.Tensor, ego_state: torch.Tensor
     ) -> torch.Tensor:
-        """planning_tokens (B, N, D) or (N, D) shared by the batch -> logits (B, N)."""
-        b = scene.batch_size
-        if planning_tokens.ndim == 2:
-            planning_tokens = planning_tokens.unsqueeze(0).expand(b, -1, -1)  # (B, N, D)
-        x = self.decoder(planning_tokens, scene)
+        """planning_tokens (B, N, D), or (N, D) shared by the batch -> logits (B, N)."""
+        x = self.decoder(planning_tokens, scene)  # (B, N, D)
         x = x + (self.navi(navi) + self.ego_state(ego_state)).unsqueeze(1)  # (B, N, D)
         return self.score(x).squeeze(-1)  # (B, N)
 
@@ -109,6 +106,9 @@ class VADv2(nn.Module):
         self.scene_encoder = SceneEncoder(config)
         planner_cls = ProbabilisticPlanner if config.planner == "probabilistic" else DeterministicPlanner
         self.planner = planner_cls(config, vocabulary)
+
+    def set_ego_normalization(self, ego_states: torch.Tensor) -> None:
+        self.planner.ego_state.set_normalization(ego_states)
 
     @property
     def vocabulary(self) -> torch.Tensor:

@@ -25,12 +25,26 @@ def sinusoidal_encoding(trajectories: torch.Tensor, num_frequencies: int) -> tor
 
 
 class PlanningTokenEncoder(nn.Module):
-    """E(a): Eq. 2's encoding followed by an MLP to d_model."""
+    """E(a): Eq. 2's encoding, standardised per channel over the vocabulary, then an MLP to D.
 
-    def __init__(self, config: VADv2Config):
+    Why standardise: with the exponent 2*pi*j/L most of Eq. 2's channels barely vary over a
+    vocabulary spanning ~100 m (cos ~ 1, sin ~ 0), so raw encodings of all trajectories are nearly
+    identical and the MLP sees their differences as a tiny perturbation; training then crawls
+    (measured: full-vocabulary cross-entropy stuck near uniform). Centring and scaling each channel
+    by its spread over the vocabulary (a fixed buffer, so candidates get the same transform)
+    keeps Eq. 2 and makes the differences the signal."""
+
+    def __init__(self, config: VADv2Config, vocabulary: torch.Tensor | None = None):
         super().__init__()
         self.num_frequencies = config.num_frequencies
         in_dim = config.num_waypoints * 2 * 2 * config.num_frequencies
+        mean, std = torch.zeros(in_dim), torch.ones(in_dim)
+        if vocabulary is not None:
+            enc = sinusoidal_encoding(vocabulary.float(), config.num_frequencies)  # (N, in_dim)
+            # Channels constant over the vocabulary are zeroed rather than blown up.
+            mean, std = enc.mean(0), enc.std(0).clamp(min=1e-2)
+        self.register_buffer("enc_mean", mean)
+        self.register_buffer("enc_std", std)
         self.mlp = nn.Sequential(
             nn.Linear(in_dim, config.d_model),
             nn.ReLU(),
@@ -39,4 +53,5 @@ class PlanningTokenEncoder(nn.Module):
 
     def forward(self, trajectories: torch.Tensor) -> torch.Tensor:
         """(..., T, 2) metres -> (..., D)."""
-        return self.mlp(sinusoidal_encoding(trajectories, self.num_frequencies))
+        enc = sinusoidal_encoding(trajectories, self.num_frequencies)
+        return self.mlp((enc - self.enc_mean) / self.enc_std)

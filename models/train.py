@@ -57,6 +57,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )
     p.add_argument("--tiny", action="store_true", help="the tiny test configuration (CI)")
     p.add_argument("--vocab-size", type=int, help="override N")
+    p.add_argument(
+        "--train-vocab-subset",
+        type=int,
+        help="override the vocabulary entries scored per training batch (0: all)",
+    )
     p.add_argument("--epochs", type=int, default=8, help="passes over the training split (default 8)")
     p.add_argument(
         "--max-steps", type=int, default=0, help="stop after this many optimizer steps in all (0: no limit)"
@@ -227,7 +232,9 @@ def main(argv: list[str] | None = None) -> int:
         val_targets = prepare_targets(val, vocab, out / "targets-val.npz", 1)
 
     torch.manual_seed(args.seed)
-    model = VADv2(config, torch.from_numpy(vocab)).to(device).train()
+    model = VADv2(config, torch.from_numpy(vocab))
+    model.set_ego_normalization(torch.from_numpy(train.arrays["ego_state"]))
+    model = model.to(device).train()
     optimizer = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
     steps_per_epoch = len(train) // (args.batch_size * world)
     total_steps = (
@@ -267,7 +274,7 @@ def main(argv: list[str] | None = None) -> int:
                 k: v.to(device)
                 for k, v in make_train(mine[i * args.batch_size : (i + 1) * args.batch_size]).items()
             }
-            vocab_index, local = sample_vocab_subset(
+            vocab_index, local, correction = sample_vocab_subset(
                 batch["target_index"].cpu(), config.vocab_size, config.train_vocab_subset, generator
             )
             vocab_index = None if vocab_index is None else vocab_index.to(device)
@@ -276,7 +283,13 @@ def main(argv: list[str] | None = None) -> int:
             out_.logits = None if out_.logits is None else out_.logits.float()
             out_.trajectory = None if out_.trajectory is None else out_.trajectory.float()
             parts = vadv2_loss(
-                config, out_, {k: v.float() for k, v in pred.items()}, batch, local.to(device), vocab_index
+                config,
+                out_,
+                {k: v.float() for k, v in pred.items()},
+                batch,
+                local.to(device),
+                vocab_index,
+                correction,
             )
             for g in optimizer.param_groups:
                 g["lr"] = lr_at(step, total_steps, args)

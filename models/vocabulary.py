@@ -35,15 +35,22 @@ def furthest_trajectory_sampling(actions: np.ndarray, n: int, seed: int = 0) -> 
     count = actions.shape[0]
     if not 0 < n <= count:
         raise ValueError(f"cannot pick n={n} trajectories from {count}")
-    endpoints = np.ascontiguousarray(actions[:, -1, :], dtype=np.float64)  # (S, 2)
+    ex = np.ascontiguousarray(actions[:, -1, 0], dtype=np.float64)  # (S,) endpoint x
+    ey = np.ascontiguousarray(actions[:, -1, 1], dtype=np.float64)  # (S,) endpoint y
     chosen = np.empty(n, dtype=np.int64)
     chosen[0] = np.random.default_rng(seed).integers(count)
     # Squared distances order the same as distances; chosen points sit at 0 so they are never
-    # picked again (Algorithm 1's S <- S \ {a}).
+    # picked again (Algorithm 1's S <- S \ {a}). In-place ufuncs: no allocation per step.
     min_dist = np.full(count, np.inf)
+    dx, dy = np.empty(count), np.empty(count)
     for i in range(1, n):
-        delta = endpoints - endpoints[chosen[i - 1]]
-        np.minimum(min_dist, np.einsum("sd,sd->s", delta, delta), out=min_dist)
+        c = chosen[i - 1]
+        np.subtract(ex, ex[c], out=dx)
+        np.multiply(dx, dx, out=dx)
+        np.subtract(ey, ey[c], out=dy)
+        np.multiply(dy, dy, out=dy)
+        np.add(dx, dy, out=dx)
+        np.minimum(min_dist, dx, out=min_dist)
         chosen[i] = int(np.argmax(min_dist))
     return chosen
 

@@ -109,3 +109,83 @@ def tiny_run(tiny_data, tmp_path_factory):
 @pytest.fixture(scope="session")
 def tiny_checkpoint(tiny_run):
     return tiny_run / "best.pt"
+
+
+@pytest.fixture(scope="session")
+def tiny_model_dir(tiny_checkpoint, tiny_data, tmp_path_factory):
+    """The tiny checkpoint exported by vadv2-export (with int8 and offline-optimised graphs)."""
+    from vadv2.exporter.export import main as export_main
+
+    out = tmp_path_factory.mktemp("repo")
+    assert (
+        export_main(
+            [str(tiny_checkpoint), "--out", str(out), "--int8", "--optimize", "--data", str(tiny_data)]
+        )
+        == 0
+    )
+    return out / "vadv2" / "1"
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class LiveServer:
+    """`vadv2-serve` in a subprocess on loopback."""
+
+    def __init__(self, model_dir, **settings):
+        import subprocess
+        import sys
+
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        args = [
+            sys.executable,
+            "-m",
+            "vadv2.service.cli",
+            "--model-dir",
+            str(model_dir),
+            "--port",
+            str(self.port),
+            "--threads",
+            "1",
+        ]
+        for k, v in settings.items():
+            args += [f"--{k.replace('_', '-')}", str(v)]
+        self.proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        self.wait_ready()
+
+    def wait_ready(self, timeout: float = 60.0) -> None:
+        import time
+
+        import httpx
+
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"server exited: {self.proc.stdout.read()}")
+            try:
+                if httpx.get(self.url + "/readyz", timeout=1).status_code == 200:
+                    return
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.1)
+        raise RuntimeError("server did not become ready")
+
+    def stop(self) -> str:
+        import signal
+
+        self.proc.send_signal(signal.SIGTERM)
+        out, _ = self.proc.communicate(timeout=30)
+        return out
+
+
+@pytest.fixture(scope="session")
+def live_server(tiny_model_dir):
+    server = LiveServer(tiny_model_dir, max_batch_size=8, max_queue_delay_ms=5)
+    yield server
+    server.stop()

@@ -1,3 +1,5 @@
+import math
+
 import torch
 
 from vadv2.models.losses import conflict_loss, distribution_loss, hungarian_match, sample_vocab_subset
@@ -31,10 +33,22 @@ def test_conflict_loss_pushes_mass_off_conflicts():
 
 def test_vocab_subset_contains_every_target():
     target = torch.tensor([7, 3, 7, 90])
-    index, local = sample_vocab_subset(target, 100, 16, torch.Generator().manual_seed(0))
+    index, local, correction = sample_vocab_subset(target, 100, 16, torch.Generator().manual_seed(0))
     assert len(index) == 16 and len(set(index.tolist())) == 16
     assert torch.equal(index[local], target)
+    # Targets are always in (q = 1, no correction); the 13 drawn from 97 others get log(97 / 13).
+    assert torch.equal(correction[:3], torch.zeros(3))
+    torch.testing.assert_close(correction[3:], torch.full((13,), math.log(97 / 13)))
     assert sample_vocab_subset(target, 100, 0)[0] is None
+
+
+def test_corrected_subset_softmax_estimates_the_full_softmax():
+    # With equal logits everywhere, the corrected sampled softmax gives the target exactly its
+    # full-vocabulary probability 1/N.
+    target = torch.tensor([4])
+    index, local, correction = sample_vocab_subset(target, 1000, 50, torch.Generator().manual_seed(0))
+    p = torch.softmax(torch.zeros(50) + correction, -1)[local]
+    torch.testing.assert_close(p, torch.tensor([1 / 1000]))
 
 
 def test_hungarian_match_finds_the_optimum():

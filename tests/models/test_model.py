@@ -51,11 +51,11 @@ def test_scene_changes_the_plan(tiny_model, tiny):
 
 
 def _loss_for(model, config, batch):
-    vocab_index, local = sample_vocab_subset(
+    vocab_index, local, correction = sample_vocab_subset(
         batch["target_index"], config.vocab_size, config.train_vocab_subset
     )
     out, pred = model(batch["images"], batch["navi"], batch["ego_state"], vocab_index)
-    return vadv2_loss(config, out, pred, batch, local, vocab_index)
+    return vadv2_loss(config, out, pred, batch, local, vocab_index, correction)
 
 
 def test_gradient_reaches_every_parameter(tiny):

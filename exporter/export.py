@@ -1,0 +1,263 @@
+"""`vadv2-export CHECKPOINT`: a checkpoint -> a versioned ONNX model directory the service loads.
+
+<out>/<name>/<version>/
+    planner.onnx        scene tokens + navi + ego state (+ candidates) -> vocabulary scores
+    encoder.onnx        sensor images -> scene tokens + agent / map predictions
+    vocabulary.npy      (N, T, 2) float32, ego frame, metres
+    manifest.json       config, I/O specs, checksums, versions, parity
+    planner.int8.onnx   with --int8: dynamically quantised planner
+    *.opt.onnx          with --optimize: onnxruntime-optimised graphs, saved offline
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import logging
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from vadv2.models.checkpoint import CheckpointError, load_checkpoint
+
+from .graphs import (
+    EncoderGraph,
+    PlannerGraph,
+    encoder_inputs,
+    encoder_outputs,
+    planner_inputs,
+    planner_outputs,
+)
+from .parity import ParityError, encoder_parity, parity_inputs, planner_parity
+
+log = logging.getLogger("vadv2.export")
+
+OPSET = 17
+MANIFEST_SCHEMA = 1
+
+
+def sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _dynamic_axes(specs: list[dict]) -> dict[str, dict[int, str]]:
+    return {s["name"]: {i: d for i, d in enumerate(s["shape"]) if isinstance(d, str)} for s in specs}
+
+
+def export_graph(
+    module: torch.nn.Module,
+    example: tuple,
+    inputs: list[dict],
+    outputs: list[dict],
+    path: Path,
+    dynamic_outputs: bool = True,
+) -> None:
+    out_axes = _dynamic_axes(outputs) if dynamic_outputs else {o["name"]: {0: "B"} for o in outputs}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation and tracer notes
+        torch.onnx.export(
+            module, example, str(path),
+            input_names=[s["name"] for s in inputs], output_names=[s["name"] for s in outputs],
+            dynamic_axes={**_dynamic_axes(inputs), **out_axes},
+            opset_version=OPSET, do_constant_folding=True, dynamo=False,
+        )  # fmt: skip
+    import onnx
+
+    onnx.checker.check_model(onnx.load(str(path)), full_check=True)
+
+
+def next_version(root: Path) -> str:
+    versions = [int(p.name) for p in root.glob("*") if p.is_dir() and p.name.isdigit()]
+    return str(max(versions, default=0) + 1)
+
+
+def optimize_offline(src: Path, dst: Path) -> None:
+    """Save onnxruntime's extended-level optimised graph: the service then starts without
+    re-optimising (the extended level is portable across CPUs, unlike the layout level)."""
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED
+    opts.optimized_model_filepath = str(dst)
+    ort.InferenceSession(str(src), opts, providers=["CPUExecutionProvider"])
+
+
+def quantize_int8(src: Path, dst: Path) -> None:
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    quantize_dynamic(str(src), str(dst), weight_type=QuantType.QInt8)
+
+
+def export(
+    checkpoint: Path,
+    out: Path,
+    name: str,
+    version: str | None,
+    int8: bool,
+    optimize: bool,
+    data: Path | None,
+    samples: int,
+) -> Path:
+    model, provenance = load_checkpoint(checkpoint)
+    model = model.float().eval()
+    config = model.config
+    root = out / name
+    version = version or next_version(root)
+    target = root / version
+    if target.exists() and any(target.iterdir()):
+        raise FileExistsError(f"{target} already exists and is not empty; pick another --version")
+    target.mkdir(parents=True, exist_ok=True)
+
+    start = time.perf_counter()
+    images, navi, ego, candidates = parity_inputs(model, data, samples)
+    with torch.no_grad():
+        scene, _ = model.scene_encoder(torch.from_numpy(images[:2]))
+    example_scene = []
+    for g in config.active_groups:
+        example_scene += [scene.tokens[g.name], scene.masks[g.name]]
+    planner_example = (
+        *example_scene,
+        torch.from_numpy(navi[:2]),
+        torch.from_numpy(ego[:2]),
+        torch.from_numpy(candidates[:2]),
+    )
+    export_graph(
+        PlannerGraph(model),
+        planner_example,
+        planner_inputs(model),
+        planner_outputs(model),
+        target / "planner.onnx",
+    )
+    # The encoder's token counts are fixed by its architecture; only the batch is dynamic.
+    export_graph(EncoderGraph(model), (torch.from_numpy(images[:2]),), encoder_inputs(model), encoder_outputs(model),
+                 target / "encoder.onnx", dynamic_outputs=False)  # fmt: skip
+    np.save(target / "vocabulary.npy", model.vocabulary.numpy().astype(np.float32))
+    log.info("exported graphs in %.1f s", time.perf_counter() - start)
+
+    parity = {"source": "validation samples" if data else "seeded random scenes"}
+    parity["encoder"] = encoder_parity(model, target / "encoder.onnx", images)
+    parity["planner_fp32"] = planner_parity(
+        model, target / "planner.onnx", images, navi, ego, candidates, require_top1=True
+    )
+    files = {"planner": "planner.onnx", "encoder": "encoder.onnx", "vocabulary": "vocabulary.npy"}
+    if int8:
+        quantize_int8(target / "planner.onnx", target / "planner.int8.onnx")
+        parity["planner_int8"] = planner_parity(
+            model, target / "planner.int8.onnx", images, navi, ego, candidates, require_top1=False
+        )
+        files["planner_int8"] = "planner.int8.onnx"
+    if optimize:
+        for key in [k for k in files if k != "vocabulary"]:
+            dst = files[key].replace(".onnx", ".opt.onnx")
+            optimize_offline(target / files[key], target / dst)
+            files[f"{key}_optimized"] = dst
+
+    import onnx
+    import onnxruntime
+
+    manifest = {
+        "manifest_schema": MANIFEST_SCHEMA,
+        "name": name,
+        "version": version,
+        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "source_checkpoint": {
+            "path": str(checkpoint),
+            "sha256": sha256(checkpoint),
+            "provenance": _summary(provenance),
+        },
+        "config": config.to_dict(),
+        "navi_classes": list(config.navi_classes),
+        "ego_state_fields": list(config.ego_state_fields),
+        "scene_groups": [{"name": g.name, "size": g.size} for g in config.active_groups],
+        "vocabulary": {
+            "file": "vocabulary.npy",
+            "shape": [config.vocab_size, config.num_waypoints, 2],
+            "dtype": "float32",
+            "dt": config.dt,
+            "frame": "ego frame: x forward, y left, metres",
+        },  # fmt: skip
+        "planner": {"inputs": planner_inputs(model), "outputs": planner_outputs(model)},
+        "encoder": {"inputs": encoder_inputs(model), "outputs": encoder_outputs(model)},
+        "files": {
+            k: {"path": v, "sha256": sha256(target / v), "bytes": (target / v).stat().st_size}
+            for k, v in files.items()
+        },
+        "opset": OPSET,
+        "versions": {
+            "torch": torch.__version__,
+            "onnx": onnx.__version__,
+            "onnxruntime": onnxruntime.__version__,
+            "numpy": np.__version__,
+        },
+        "parity": parity,
+    }
+    # One checksum for the whole model: what the service reports with every plan.
+    manifest["checksum"] = hashlib.sha256(
+        "".join(f["sha256"] for f in manifest["files"].values()).encode()
+    ).hexdigest()
+    (target / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
+    return target
+
+
+def _summary(provenance: dict) -> dict:
+    keep = ("code_version", "data", "data_manifest_sha256", "seed", "world_size")
+    out = {k: provenance[k] for k in keep if k in provenance}
+    if "metrics" in provenance:
+        out["metrics"] = provenance["metrics"]
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="vadv2-export",
+        description="Export a VADv2 checkpoint to an ONNX model directory for vadv2-serve.",
+    )
+    parser.add_argument("checkpoint", help="checkpoint written by vadv2-train (.pt)")
+    parser.add_argument(
+        "--out",
+        default="model_repository",
+        help="repository root; writes OUT/NAME/VERSION (default model_repository)",
+    )
+    parser.add_argument("--name", default="vadv2", help="model name (default vadv2)")
+    parser.add_argument("--version", help="version folder (default: one above the highest existing)")
+    parser.add_argument(
+        "--int8",
+        action="store_true",
+        help="also write a dynamically quantised planner and its parity figures",
+    )
+    parser.add_argument(
+        "--optimize",
+        action="store_true",
+        help="also save onnxruntime-optimised graphs so the service starts faster",
+    )
+    parser.add_argument(
+        "--data",
+        help="vadv2-data folder: check parity on its validation samples (default: seeded random scenes)",
+    )
+    parser.add_argument(
+        "--parity-samples", type=int, default=64, help="samples for the parity check (default 64)"
+    )
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+    torch.set_num_threads(max(torch.get_num_threads(), 1))
+    try:
+        target = export(Path(args.checkpoint), Path(args.out), args.name, args.version, args.int8, args.optimize,
+                        Path(args.data) if args.data else None, args.parity_samples)  # fmt: skip
+    except (CheckpointError, ParityError, FileExistsError, FileNotFoundError, ValueError) as exc:
+        print(f"vadv2-export: error: {exc}", file=sys.stderr)  # noqa: T201
+        return 2
+    print(target)  # noqa: T201  (the one line scripts read: where the model went)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,295 @@
+"""The FastAPI application: `create_app(settings)` builds it; the lifespan loads the model once,
+warms it up, starts the batcher, and on shutdown drains queued requests before stopping."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import time
+from contextlib import asynccontextmanager
+from typing import Annotated
+
+import numpy as np
+from fastapi import Depends, FastAPI, Query, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, Response
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from pydantic import ValidationError
+
+from .batcher import Batcher, DeadlineExceeded, Overloaded, Pending
+from .engine import Engine
+from .metrics import Metrics
+from .pipeline import InputError, decode, encode
+from .protocol import ErrorBody, ErrorEnvelope, GroupSpec, Health, ModelSummary, PlanRequest, PlanResponse
+from .settings import Settings
+from .tensors import TensorError, read_safetensors
+
+log = logging.getLogger("vadv2.service")
+
+SAFETENSORS = "application/x-safetensors"
+UNINSTRUMENTED = {"/metrics", "/healthz", "/readyz", "/v2/health/live", "/v2/health/ready"}
+ERRORS = {code: {"model": ErrorEnvelope, "description": text} for code, text in {
+    400: "malformed body", 404: "unknown model", 413: "body too large", 415: "unsupported content type",
+    422: "invalid field", 429: "queue full (Retry-After)", 500: "internal error", 503: "not ready (Retry-After)",
+    504: "deadline exceeded before the request ran",
+}.items()}  # fmt: skip
+
+
+class ServiceError(Exception):
+    def __init__(
+        self,
+        status: int,
+        type_: str,
+        message: str,
+        field: str | None = None,
+        retry_after: float | None = None,
+    ):
+        super().__init__(message)
+        self.status, self.type, self.message, self.field, self.retry_after = (
+            status,
+            type_,
+            message,
+            field,
+            retry_after,
+        )
+
+
+def error_response(
+    status: int, type_: str, message: str, field=None, request_id=None, retry_after=None
+) -> JSONResponse:
+    body = ErrorEnvelope(
+        error=ErrorBody(code=status, type=type_, message=message, field=field, request_id=request_id)
+    )
+    headers = {"Retry-After": str(max(1, round(retry_after)))} if retry_after is not None else None
+    return JSONResponse(body.model_dump(), status_code=status, headers=headers)
+
+
+class State:
+    """Everything the lifespan creates: the routes reach it through `get_state`."""
+
+    def __init__(self, settings: Settings):
+        self.settings = settings
+        self.metrics = Metrics()
+        self.engine: Engine | None = None
+        self.batcher: Batcher | None = None
+        self.ready = False
+        self.startup_seconds = 0.0
+        self.batch_seconds = 0.05  # running average of one batch's run time, for Retry-After
+
+    def drain_estimate_s(self) -> float:
+        """Seconds until the current queue has drained: what a refused client should wait."""
+        batches = self.batcher.depth() / self.settings.max_batch_size if self.batcher else 1
+        return batches * self.batch_seconds
+
+    def on_batch(self, batch: list[Pending], started: float) -> None:
+        m = self.metrics
+        m.batch_size.observe(len(batch))
+        self.batch_seconds = 0.9 * self.batch_seconds + 0.1 * (time.monotonic() - started)
+        job = batch[0].job
+        m.inference.labels("planner").observe(job.timings.get("planner_ms", 0.0) / 1000.0)
+        if any(p.job.images is not None for p in batch):
+            m.inference.labels("encoder").observe(
+                max(p.job.timings.get("encoder_ms", 0.0) for p in batch) / 1000.0
+            )
+        for p in batch:
+            m.queue_wait.observe(max(started - p.job.arrival - p.job.decode_ms / 1000.0, 0.0))
+
+    def on_expired(self, _: Pending) -> None:
+        self.metrics.rejections.labels("deadline").inc()
+
+
+def get_state(request: Request) -> State:
+    return request.app.state.vadv2
+
+
+StateDep = Annotated[State, Depends(get_state)]
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or Settings()
+    state = State(settings)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        start = time.perf_counter()
+        state.engine = Engine(settings.model_dir, settings.intra_op_threads, settings.planner_variant)
+        warm = state.engine.warm_up(settings.warmup_runs)
+        info = state.engine.info
+        state.metrics.model_info.info({"name": info.name, "version": info.version, "checksum": info.checksum})
+        state.batcher = Batcher(state.engine, settings.max_batch_size, settings.max_queue_delay_ms, settings.max_queue_size,
+                                on_batch=state.on_batch, on_expired=state.on_expired)  # fmt: skip
+        state.batcher.start()
+        state.startup_seconds = time.perf_counter() - start
+        state.ready = True
+        log.info("serving %s v%s from %s (warm-up %.2f s, ready in %.2f s)", info.name, info.version, settings.model_dir,
+                 warm, state.startup_seconds)  # fmt: skip
+        yield
+        state.ready = False
+        await asyncio.to_thread(state.batcher.drain, 30.0)
+
+    app = FastAPI(title="vadv2-serve", version="0.1.0", lifespan=lifespan, responses=ERRORS,
+                  description="VADv2 probabilistic planning over onnxruntime. Frames: ego, x forward, y left, metres, seconds.")  # fmt: skip
+    app.state.vadv2 = state
+
+    @app.middleware("http")
+    async def instrument(request: Request, call_next):
+        start = time.perf_counter()
+        length = request.headers.get("content-length")
+        if length is not None and length.isdigit() and int(length) > settings.max_body_bytes:
+            response = error_response(
+                413,
+                "payload_too_large",
+                f"body of {length} bytes exceeds the limit of {settings.max_body_bytes}",
+            )
+        else:
+            response = await call_next(request)
+        route = request.scope.get("route")
+        path = route.path if route is not None else "unmatched"
+        if request.url.path not in UNINSTRUMENTED:
+            state.metrics.request_duration.labels(path, f"{response.status_code // 100}xx").observe(
+                time.perf_counter() - start
+            )
+        return response
+
+    @app.exception_handler(ServiceError)
+    async def _service_error(request: Request, exc: ServiceError):
+        return error_response(
+            exc.status, exc.type, exc.message, exc.field, request.headers.get("x-request-id"), exc.retry_after
+        )
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation_error(request: Request, exc: RequestValidationError):
+        first = exc.errors()[0]
+        loc = ".".join(str(p) for p in first["loc"] if p != "body")
+        return error_response(
+            422,
+            "validation_error",
+            f"{loc}: {first['msg']}",
+            loc or None,
+            request.headers.get("x-request-id"),
+        )
+
+    @app.exception_handler(Exception)
+    async def _internal_error(request: Request, exc: Exception):
+        request_id = request.headers.get("x-request-id")
+        log.exception("internal error (request %s)", request_id)
+        return error_response(
+            500, "internal_error", "internal error; the traceback is in the server log", None, request_id
+        )
+
+    async def read_plan_request(request: Request) -> tuple[PlanRequest, dict[str, np.ndarray]]:
+        body = await request.body()
+        if len(body) > settings.max_body_bytes:
+            raise ServiceError(
+                413,
+                "payload_too_large",
+                f"body of {len(body)} bytes exceeds the limit of {settings.max_body_bytes}",
+            )
+        ctype = request.headers.get("content-type", "application/json").split(";")[0].strip()
+        try:
+            if ctype == "application/json":
+                try:
+                    payload = json.loads(body)
+                except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+                    raise ServiceError(400, "bad_request", f"body is not valid JSON ({exc})") from None
+                return PlanRequest.model_validate(payload), {}
+            if ctype == SAFETENSORS:
+                tensors, metadata = read_safetensors(body, max_elements=settings.max_body_bytes)
+                fields = {}
+                for key, text in metadata.items():
+                    try:
+                        fields[key] = json.loads(text)
+                    except json.JSONDecodeError:
+                        fields[key] = text  # plain strings (navi="follow_lane", request_id) need no quoting
+                fields.setdefault("navi", 0 if "navi" in tensors else None)
+                fields.setdefault("ego_state", [])
+                return PlanRequest.model_validate(fields), tensors
+        except TensorError as exc:
+            raise ServiceError(422, "validation_error", str(exc), exc.field) from None
+        except ValidationError as exc:
+            first = exc.errors()[0]
+            loc = ".".join(str(p) for p in first["loc"])
+            raise ServiceError(422, "validation_error", f"{loc}: {first['msg']}", loc or None) from None
+        raise ServiceError(
+            415, "unsupported_media_type", f"content-type {ctype!r}; send application/json or {SAFETENSORS}"
+        )
+
+    @app.post("/plan", response_model=PlanResponse, response_model_exclude_none=True,
+              openapi_extra={"requestBody": {"content": {
+                  "application/json": {"schema": {"$ref": "#/components/schemas/PlanRequest"}},
+                  SAFETENSORS: {"schema": {"type": "string", "format": "binary"},
+                                "description": "safetensors: tensors named as the JSON fields (or <group>_tokens/_mask); "
+                                               "other fields as JSON strings in __metadata__"}},
+                  "required": True}})  # fmt: skip
+    async def plan(request: Request, st: StateDep) -> PlanResponse:
+        """Plan from an encoded scene or from sensor images."""
+        arrival = time.monotonic()
+        if not st.ready:
+            raise ServiceError(503, "not_ready", "model is loading or shutting down", retry_after=1)
+        req, tensors = await read_plan_request(request)
+        try:
+            job = decode(req, tensors, st.engine.info, st.settings, arrival)
+        except InputError as exc:
+            raise ServiceError(exc.status, "validation_error", str(exc), exc.field) from None
+        try:
+            future = st.batcher.submit(job)
+        except Overloaded as exc:
+            st.metrics.rejections.labels("queue_full").inc()
+            raise ServiceError(429, "overloaded", str(exc), retry_after=st.drain_estimate_s()) from None
+        st.metrics.queue_depth.set(st.batcher.depth())
+        try:
+            row, started = await asyncio.wait_for(
+                future, timeout=max(job.deadline - time.monotonic(), 0) + 5.0
+            )
+        except (DeadlineExceeded, asyncio.TimeoutError) as exc:
+            raise ServiceError(504, "deadline_exceeded", str(exc) or "deadline exceeded") from None
+        finally:
+            st.metrics.queue_depth.set(st.batcher.depth())
+        if time.monotonic() > job.deadline:
+            st.metrics.rejections.labels("deadline").inc()
+            raise ServiceError(504, "deadline_exceeded", "the plan was computed after the request's deadline")
+        response = encode(job, row, st.engine.info, started)
+        st.metrics.decisions.labels(response.decision.planner).inc()
+        log.info("plan %s: %s p=%.4f total %.1f ms (batch %d)", job.request_id, response.decision.planner, response.confidence.top1,
+                 response.timings.total_ms, response.timings.batch_size)  # fmt: skip
+        return response
+
+    @app.get("/healthz", response_model=Health)
+    async def healthz() -> Health:
+        """Liveness: the process answers."""
+        return Health(status="alive")
+
+    @app.get("/readyz", response_model=Health)
+    async def readyz(st: StateDep):
+        """Readiness: the model is loaded and warmed up."""
+        if not st.ready:
+            return error_response(503, "not_ready", "model is loading or shutting down", retry_after=1)
+        return Health(status="ready")
+
+    @app.get("/model", response_model=ModelSummary, response_model_exclude_none=True)
+    async def model(
+        st: StateDep,
+        vocabulary: Annotated[bool, Query(description="include the (N, T, 2) vocabulary")] = False,
+    ):
+        """The served model: identity, inputs and their units, and optionally the vocabulary."""
+        if st.engine is None:
+            raise ServiceError(503, "not_ready", "model is loading", retry_after=1)
+        info = st.engine.info
+        m = info.manifest
+        return ModelSummary(
+            name=info.name, version=info.version, checksum=info.checksum, vocabulary_size=len(info.vocabulary),
+            num_waypoints=info.vocabulary.shape[1], dt=info.dt, navi_classes=list(info.spec.navi_classes),
+            ego_state_fields=list(info.spec.ego_state_fields),
+            scene_groups=[GroupSpec(name=g, default_size=s, d_model=info.d_model) for g, s in info.groups],
+            image_shape=list(info.spec.image_shape), planner_inputs=m["planner"]["inputs"], encoder_inputs=m["encoder"]["inputs"],
+            parity=m.get("parity", {}), vocabulary=info.vocabulary.tolist() if vocabulary else None,
+        )  # fmt: skip
+
+    @app.get("/metrics", include_in_schema=False)
+    async def metrics(st: StateDep):
+        if st.batcher is not None:
+            st.metrics.queue_depth.set(st.batcher.depth())
+        return Response(generate_latest(st.metrics.registry), media_type=CONTENT_TYPE_LATEST)
+
+    return app

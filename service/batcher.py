@@ -1,0 +1,163 @@
+"""Micro-batching: a bounded queue in front of one worker thread that owns the engine.
+
+HTTP handlers `submit` a job and await its future; a full queue refuses at once (the handler
+answers 429 with Retry-After), so waiting is bounded by the queue size. The worker `collect`s a
+batch: the first job, then whatever compatible jobs arrive within max_queue_delay, up to
+max_batch_size; jobs past their deadline are taken out and answered 504 without being run.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import queue
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from .engine import Engine
+from .pipeline import PlanJob, run_batch
+
+log = logging.getLogger("vadv2.service")
+
+
+class Overloaded(RuntimeError):
+    """The queue is full."""
+
+
+class DeadlineExceeded(RuntimeError):
+    """The job's deadline passed before it ran."""
+
+
+@dataclass
+class Pending:
+    job: PlanJob
+    future: asyncio.Future
+    loop: asyncio.AbstractEventLoop
+
+
+def collect(
+    q: queue.Queue,
+    carry: deque,
+    max_size: int,
+    max_delay_s: float,
+    now: Callable[[], float] = time.monotonic,
+    block_s: float = 0.1,
+) -> tuple[list[Pending], list[Pending]]:
+    """Take one batch from `carry` (jobs held back from the last batch) then the queue.
+
+    Returns (batch, expired). All jobs in a batch have the same number of candidates K, so their
+    outputs have one shape; a job with another K is held in `carry` for the next batch. Returns
+    ([], []) if nothing arrives within `block_s`."""
+    batch: list[Pending] = []
+    expired: list[Pending] = []
+    held: list[Pending] = []
+
+    def take(p: Pending) -> None:
+        if p.job.deadline <= now():
+            expired.append(p)
+        elif not batch or p.job.num_candidates == batch[0].job.num_candidates:
+            batch.append(p)
+        else:
+            held.append(p)
+
+    while carry and len(batch) < max_size:
+        take(carry.popleft())
+    if not batch:
+        try:
+            take(q.get(timeout=block_s))
+        except queue.Empty:
+            carry.extendleft(reversed(held))
+            return [], expired
+    close = now() + max_delay_s
+    while len(batch) < max_size:
+        remaining = close - now()
+        try:
+            p = q.get_nowait() if remaining <= 0 else q.get(timeout=remaining)
+        except queue.Empty:
+            break
+        take(p)
+        if remaining <= 0 and q.empty():
+            break
+    carry.extendleft(reversed(held))
+    return batch, expired
+
+
+class Batcher:
+    def __init__(self, engine: Engine, max_batch_size: int, max_queue_delay_ms: float, max_queue_size: int,
+                 on_batch: Callable[[list[Pending], float], None] | None = None,
+                 on_expired: Callable[[Pending], None] | None = None):  # fmt: skip
+        self.engine = engine
+        self.max_batch_size = max_batch_size
+        self.max_delay_s = max_queue_delay_ms / 1000.0
+        self.queue: queue.Queue = queue.Queue(maxsize=max_queue_size)
+        self.carry: deque = deque()
+        self.on_batch = on_batch
+        self.on_expired = on_expired
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="vadv2-batcher", daemon=True)
+        self.in_flight = 0
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def depth(self) -> int:
+        return self.queue.qsize() + len(self.carry) + self.in_flight
+
+    def submit(self, job: PlanJob) -> asyncio.Future:
+        loop = asyncio.get_running_loop()
+        future = loop.create_future()
+        try:
+            self.queue.put_nowait(Pending(job, future, loop))
+        except queue.Full:
+            raise Overloaded(f"queue full ({self.queue.maxsize} requests waiting)") from None
+        return future
+
+    def drain(self, timeout_s: float) -> None:
+        """Stop after every queued job has been answered (graceful shutdown), or after timeout."""
+        end = time.monotonic() + timeout_s
+        while self.depth() and time.monotonic() < end:
+            time.sleep(0.01)
+        self._stop.set()
+        self._thread.join(timeout=max(end - time.monotonic(), 0.1))
+
+    @staticmethod
+    def _resolve(p: Pending, result=None, error: BaseException | None = None) -> None:
+        def settle() -> None:
+            if p.future.done():  # the client went away and the handler was cancelled
+                return
+            if error is not None:
+                p.future.set_exception(error)
+            else:
+                p.future.set_result(result)
+
+        p.loop.call_soon_threadsafe(settle)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            batch, expired = collect(self.queue, self.carry, self.max_batch_size, self.max_delay_s)
+            for p in expired:
+                if self.on_expired:
+                    self.on_expired(p)
+                self._resolve(
+                    p, error=DeadlineExceeded("deadline passed while queued; the request was not run")
+                )
+            if not batch:
+                continue
+            started = time.monotonic()
+            self.in_flight = len(batch)
+            try:
+                rows = run_batch(self.engine, [p.job for p in batch])
+            except Exception as exc:  # reported per request as a 500; the worker keeps serving
+                log.exception("batch of %d failed", len(batch))
+                for p in batch:
+                    self._resolve(p, error=exc)
+            else:
+                for p, row in zip(batch, rows, strict=True):
+                    self._resolve(p, (row, started))
+                if self.on_batch:
+                    self.on_batch(batch, started)
+            finally:
+                self.in_flight = 0

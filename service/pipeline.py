@@ -1,0 +1,355 @@
+"""The request pipeline's paired verbs: decode a request into a PlanJob, collate jobs into a batch,
+run the graphs, and encode each job's response. Plain functions over plain data, so each is
+testable without a server."""
+
+from __future__ import annotations
+
+import io
+import math
+import time
+import uuid
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from vadv2.models.features import FeatureError
+
+from .engine import Engine, ModelInfo
+from .protocol import (
+    Confidence,
+    Decision,
+    ModelRef,
+    PlanRequest,
+    PlanResponse,
+    RankedTrajectory,
+    Timings,
+    Waypoint,
+)
+from .settings import Settings
+from .tensors import TensorError, from_json_value
+
+MAX_TOKENS_PER_GROUP = 1024
+MAX_COORD_M = 1000.0
+
+
+class InputError(ValueError):
+    """A 4xx-worthy problem with one field of a request."""
+
+    def __init__(self, field: str, message: str, status: int = 422):
+        super().__init__(f"{field}: {message}")
+        self.field, self.message, self.status = field, message, status
+
+
+@dataclass
+class PlanJob:
+    request_id: str
+    navi: np.ndarray  # (C,) float32
+    ego_state: np.ndarray  # (E,) float32
+    candidates: np.ndarray  # (K, T, 2) float32
+    scene: dict[str, tuple[np.ndarray, np.ndarray]] | None  # group -> ((M, D) float32, (M,) bool)
+    images: np.ndarray | None  # (history, H, W) uint8
+    top_k: int
+    threshold: float
+    return_distribution: bool
+    arrival: float  # time.monotonic()
+    deadline: float  # time.monotonic() after which the job is not run
+    decode_ms: float = 0.0
+    timings: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def num_candidates(self) -> int:
+        return len(self.candidates)
+
+
+# ---------------------------------------------------------------------------------------- decode
+
+
+def _array(name: str, value: Any, dtype: str, ndim: int, max_elements: int = 1 << 24) -> np.ndarray:
+    try:
+        arr = value if isinstance(value, np.ndarray) else from_json_value(name, value, dtype, max_elements)
+    except TensorError as exc:
+        raise InputError(exc.field, exc.message) from None
+    if arr.ndim != ndim:
+        raise InputError(name, f"expected {ndim} dimensions, got shape {list(arr.shape)}")
+    if dtype == "bool":
+        if arr.dtype != np.bool_:
+            raise InputError(name, f"expected dtype bool, got {arr.dtype}")
+    elif dtype == "uint8":
+        if arr.dtype != np.uint8:
+            raise InputError(name, f"expected dtype uint8, got {arr.dtype}")
+    else:
+        if arr.dtype.kind != "f":
+            raise InputError(name, f"expected floating-point values, got {arr.dtype}")
+        arr = arr.astype(np.float32)
+        if not np.isfinite(arr).all():
+            raise InputError(name, "contains NaN or Inf")
+    return arr
+
+
+def _scene_group(info: ModelInfo, name: str, tokens: Any, mask: Any) -> tuple[np.ndarray, np.ndarray]:
+    t = _array(f"scene.{name}.tokens", tokens, "float32", 2)
+    if t.shape[1] != info.d_model or t.shape[0] > MAX_TOKENS_PER_GROUP:
+        raise InputError(
+            f"scene.{name}.tokens",
+            f"expected shape (M, {info.d_model}) with M <= {MAX_TOKENS_PER_GROUP}, got {list(t.shape)}",
+        )
+    m = np.ones(len(t), bool) if mask is None else _array(f"scene.{name}.mask", mask, "bool", 1)
+    if m.shape != (len(t),):
+        raise InputError(
+            f"scene.{name}.mask", f"expected shape ({len(t)},) to match the tokens, got {list(m.shape)}"
+        )
+    return t, m
+
+
+def _scene(
+    info: ModelInfo, req: PlanRequest, arrays: dict[str, np.ndarray]
+) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    names = [g for g, _ in info.groups]
+    grouped = {k[: -len("_tokens")] for k in arrays if k.endswith("_tokens") and k != "scene_tokens"}
+    if req.scene is not None or grouped:
+        given = dict(req.scene or {})
+        scene_names = set(given) | grouped
+        if set(scene_names) != set(names):
+            raise InputError("scene", f"expected exactly the groups {names}; got {sorted(scene_names)}")
+        out = {}
+        for g in names:
+            if g in given:
+                out[g] = _scene_group(info, g, given[g].tokens, given[g].mask)
+            else:
+                out[g] = _scene_group(info, g, arrays[f"{g}_tokens"], arrays.get(f"{g}_mask"))
+        return out
+    flat = arrays.get("scene_tokens", req.scene_tokens)
+    t, m = _scene_group(info, "scene_tokens", flat, arrays.get("scene_mask", req.scene_mask))
+    total = sum(size for _, size in info.groups)
+    if len(t) != total:
+        raise InputError(
+            "scene_tokens",
+            f"ungrouped tokens must hold the default group sizes {dict(info.groups)} ({total} in all), got {len(t)}",
+        )
+    out, start = {}, 0
+    for g, size in info.groups:
+        out[g] = (t[start : start + size], m[start : start + size])
+        start += size
+    return out
+
+
+def _images(info: ModelInfo, value: Any) -> np.ndarray:
+    spec = info.spec
+    if isinstance(value, list) and value and all(isinstance(v, str) for v in value):
+        if len(value) != spec.image_history:
+            raise InputError(
+                "images", f"expected {spec.image_history} encoded frames (oldest first), got {len(value)}"
+            )
+        return np.stack(
+            [
+                _decode_image(f"images[{i}]", v, spec.image_height, spec.image_width)
+                for i, v in enumerate(value)
+            ]
+        )
+    arr = _array("images", value, "uint8", 3)
+    try:
+        return spec.images(arr)
+    except FeatureError as exc:
+        raise InputError(exc.field, exc.message) from None
+
+
+def _decode_image(name: str, b64: str, height: int, width: int) -> np.ndarray:
+    import base64
+    import binascii
+
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        raw = base64.b64decode(b64, validate=True)
+        with Image.open(io.BytesIO(raw)) as img:
+            if img.format not in ("PNG", "JPEG"):
+                raise InputError(name, f"expected a PNG or JPEG image, got {img.format}")
+            if img.size != (width, height):
+                raise InputError(
+                    name,
+                    f"expected a {width}x{height} (width x height) image, got {img.size[0]}x{img.size[1]}",
+                )
+            return np.asarray(img.convert("L"), dtype=np.uint8)
+    except (binascii.Error, ValueError) as exc:
+        if isinstance(exc, InputError):
+            raise
+        raise InputError(name, "not valid base64") from None
+    except (UnidentifiedImageError, OSError, SyntaxError):
+        raise InputError(name, "corrupt or unreadable image data") from None
+
+
+def _navi(info: ModelInfo, value: Any) -> np.ndarray:
+    if isinstance(value, np.ndarray) and value.ndim == 0:
+        value = value.item()
+    if isinstance(value, (list, np.ndarray)):
+        v = _array("navi", value, "float32", 1)
+        c = len(info.spec.navi_classes)
+        if v.shape != (c,) or (v < 0).any() or abs(float(v.sum()) - 1.0) > 1e-3:
+            raise InputError(
+                "navi",
+                f"a one-hot navi must have {c} non-negative entries summing to 1 ({list(info.spec.navi_classes)})",
+            )
+        return v
+    try:
+        return info.spec.navi(value)
+    except FeatureError as exc:
+        raise InputError(exc.field, exc.message) from None
+
+
+def decode(
+    req: PlanRequest, arrays: dict[str, np.ndarray], info: ModelInfo, settings: Settings, arrival: float
+) -> PlanJob:
+    """A validated request (+ binary tensors, when the body was safetensors) -> a PlanJob."""
+    start = time.perf_counter()
+    if req.top_k > settings.max_top_k:
+        raise InputError("top_k", f"must be between 1 and {settings.max_top_k}")
+    threshold = (
+        settings.confidence_threshold if req.confidence_threshold is None else req.confidence_threshold
+    )
+    if not settings.threshold_min <= threshold <= settings.threshold_max:
+        raise InputError(
+            "confidence_threshold",
+            f"must lie within the server's range [{settings.threshold_min}, {settings.threshold_max}]",
+        )
+    has_scene = (
+        req.scene is not None or req.scene_tokens is not None or any(k.endswith("_tokens") for k in arrays)
+    )
+    has_images = req.images is not None or "images" in arrays
+    if has_scene == has_images:
+        raise InputError("scene", "send exactly one of an encoded scene (scene or scene_tokens) or images")
+    try:
+        ego = info.spec.ego_state(arrays.get("ego_state", req.ego_state))
+    except FeatureError as exc:
+        raise InputError(exc.field, exc.message) from None
+    t = info.vocabulary.shape[1]
+    cand_value = arrays.get("candidates", req.candidates)
+    if cand_value is None:
+        candidates = np.zeros((0, t, 2), np.float32)
+    else:
+        candidates = _array("candidates", cand_value, "float32", 3)
+        if candidates.shape[1:] != (t, 2) or len(candidates) > settings.max_candidates:
+            raise InputError(
+                "candidates",
+                f"expected shape (K, {t}, 2) with K <= {settings.max_candidates}, got {list(candidates.shape)}",
+            )
+        if np.abs(candidates).max(initial=0) > MAX_COORD_M:
+            raise InputError("candidates", f"coordinates beyond +-{MAX_COORD_M} m")
+    deadline_ms = req.deadline_ms or settings.deadline_ms
+    return PlanJob(
+        request_id=req.request_id or uuid.uuid4().hex,
+        navi=_navi(info, arrays.get("navi", req.navi)),
+        ego_state=ego,
+        candidates=candidates,
+        scene=_scene(info, req, arrays) if has_scene else None,
+        images=_images(info, arrays.get("images", req.images)) if has_images else None,
+        top_k=req.top_k,
+        threshold=threshold,
+        return_distribution=req.return_distribution,
+        arrival=arrival,
+        deadline=arrival + deadline_ms / 1000.0,
+        decode_ms=(time.perf_counter() - start) * 1000.0,
+    )
+
+
+# ----------------------------------------------------------------------------------- run a batch
+
+
+def _pad(arrays: list[np.ndarray], fill: Any = 0) -> np.ndarray:
+    """Stack (M_i, ...) arrays into (B, max M, ...), padding with `fill`."""
+    m = max(len(a) for a in arrays)
+    out = np.full((len(arrays), m, *arrays[0].shape[1:]), fill, dtype=arrays[0].dtype)
+    for i, a in enumerate(arrays):
+        out[i, : len(a)] = a
+    return out
+
+
+def run_batch(engine: Engine, jobs: list[PlanJob]) -> list[dict[str, np.ndarray]]:
+    """Runs one micro-batch (all jobs share K) and returns each job's rows of the outputs. Image
+    jobs go through the encoder first; then every job's tokens are padded to the batch's longest
+    group (padding is masked out, so it changes no score)."""
+    info = engine.info
+    encoder_ms = 0.0
+    image_jobs = [j for j in jobs if j.images is not None]
+    encoded: dict[int, dict[str, tuple[np.ndarray, np.ndarray]]] = {}
+    if image_jobs:
+        start = time.perf_counter()
+        out = engine.run_encoder(np.stack([j.images for j in image_jobs]))
+        encoder_ms = (time.perf_counter() - start) * 1000.0
+        for row, job in enumerate(image_jobs):
+            encoded[id(job)] = {g: (out[f"{g}_tokens"][row], out[f"{g}_mask"][row]) for g, _ in info.groups}
+    scenes = [j.scene if j.scene is not None else encoded[id(j)] for j in jobs]
+    feeds = {}
+    for g, _ in info.groups:
+        feeds[f"{g}_tokens"] = _pad([s[g][0] for s in scenes], 0.0)
+        feeds[f"{g}_mask"] = _pad([s[g][1] for s in scenes], False)
+    feeds["navi"] = np.stack([j.navi for j in jobs])
+    feeds["ego_state"] = np.stack([j.ego_state for j in jobs])
+    feeds["candidates"] = np.stack([j.candidates for j in jobs])
+    start = time.perf_counter()
+    result = engine.run_planner(feeds)
+    planner_ms = (time.perf_counter() - start) * 1000.0
+    rows = []
+    for i, job in enumerate(jobs):
+        job.timings.update(
+            encoder_ms=encoder_ms if job.images is not None else 0.0,
+            planner_ms=planner_ms,
+            batch_size=len(jobs),
+        )
+        rows.append({k: v[i] for k, v in result.items()})
+    return rows
+
+
+# ---------------------------------------------------------------------------------------- encode
+
+
+def confidence_of(probs: np.ndarray) -> Confidence:
+    """probs: (N + K,) one distribution."""
+    top2 = np.partition(probs, -2)[-2:] if len(probs) > 1 else np.array([0.0, probs[0]])
+    p = probs[probs > 0]
+    entropy = float(-(p * np.log(p)).sum())
+    return Confidence(
+        top1=float(top2[1]),
+        margin=float(top2[1] - top2[0]),
+        normalized_entropy=entropy / math.log(len(probs)) if len(probs) > 1 else 0.0,
+    )
+
+
+def encode(job: PlanJob, row: dict[str, np.ndarray], info: ModelInfo, started: float) -> PlanResponse:
+    """One job's outputs -> its response. `started` is when its batch began (end of queueing)."""
+    t0 = time.perf_counter()
+    vocab_probs, cand_probs = row["probabilities"], row["candidate_probabilities"]
+    probs = np.concatenate([vocab_probs, cand_probs])  # (N + K,)
+    n = len(vocab_probs)
+    k = min(job.top_k, len(probs))
+    top = np.argpartition(-probs, k - 1)[:k]
+    top = top[np.argsort(-probs[top], kind="stable")]
+    steps = (np.arange(info.vocabulary.shape[1]) + 1) * info.dt
+    ranked = []
+    for rank, idx in enumerate(top, 1):
+        is_vocab = idx < n
+        traj = info.vocabulary[idx] if is_vocab else job.candidates[idx - n]
+        ranked.append(RankedTrajectory(
+            rank=rank, source="vocabulary" if is_vocab else "candidate", index=int(idx if is_vocab else idx - n),
+            probability=float(probs[idx]),
+            waypoints=[Waypoint(t=float(t), x=float(x), y=float(y)) for t, (x, y) in zip(steps, traj, strict=True)],
+        ))  # fmt: skip
+    conf = confidence_of(probs)
+    learned = conf.top1 >= job.threshold
+    decision = Decision(
+        planner="learned" if learned else "fallback",
+        threshold=job.threshold,
+        reason=f"top-1 probability {conf.top1:.4f} {'>=' if learned else '<'} threshold {job.threshold:.4f}",
+    )
+    encode_ms = (time.perf_counter() - t0) * 1000.0
+    now = time.monotonic()
+    timings = Timings(
+        queue_ms=max((started - job.arrival) * 1000.0 - job.decode_ms, 0.0), decode_ms=job.decode_ms, encoder_ms=job.timings.get("encoder_ms", 0.0),
+        planner_ms=job.timings.get("planner_ms", 0.0), encode_ms=encode_ms, total_ms=(now - job.arrival) * 1000.0,
+        batch_size=int(job.timings.get("batch_size", 1)),
+    )  # fmt: skip
+    return PlanResponse(
+        request_id=job.request_id, trajectories=ranked, confidence=conf, decision=decision,
+        model=ModelRef(name=info.name, version=info.version, checksum=info.checksum), timings=timings,
+        distribution=[float(p) for p in vocab_probs] if job.return_distribution else None,
+    )  # fmt: skip

@@ -1,0 +1,221 @@
+"""Every request and response schema of the service, and the one error envelope.
+
+Arrays in JSON are either nested lists or {"b64": base64 of little-endian bytes, "shape": [...],
+"dtype": "float32" | "uint8" | "bool" | ...}. Frames: ego frame, x forward, y left, metres,
+seconds.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+ArrayJSON = Annotated[
+    Any, Field(description='nested list, or {"b64": str, "shape": [int], "dtype": str} (little-endian)')
+]
+
+
+class Request(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class PlanOptions(Request):
+    top_k: int = Field(
+        5, ge=1, description="number of ranked trajectories to return (bounded by the server's max_top_k)"
+    )
+    return_distribution: bool = Field(
+        False, description="also return the probability of every vocabulary entry"
+    )
+    confidence_threshold: float | None = Field(
+        None,
+        ge=0,
+        le=1,
+        description="override the server's fallback threshold (must lie in the server's allowed range)",
+    )
+    deadline_ms: float | None = Field(
+        None, gt=0, description="give up (504) if not answered within this many ms of arrival"
+    )
+    request_id: str | None = Field(
+        None, max_length=128, description="echoed in the response and logs; generated when absent"
+    )
+
+
+class SceneGroupInput(Request):
+    tokens: ArrayJSON = Field(description="(M, D) float32 scene tokens of this group")
+    mask: ArrayJSON | None = Field(None, description="(M,) bool, True = real token; all True when omitted")
+
+
+class PlanRequest(PlanOptions):
+    """Either an encoded scene (`scene` + navi + ego_state) or sensor images (`images`)."""
+
+    scene: dict[str, SceneGroupInput] | None = Field(
+        None, description="scene tokens per group (names and D from GET /model), e.g. map, agent, image"
+    )
+    scene_tokens: ArrayJSON | None = Field(
+        None,
+        description="ungrouped (M, D) tokens: split into groups by the manifest's default group sizes, in cascade order",
+    )
+    scene_mask: ArrayJSON | None = Field(None, description="(M,) bool mask for scene_tokens")
+    images: ArrayJSON | list[str] | None = Field(
+        None,
+        description="sensor stack: a (history, H, W) uint8 array, or one base64 PNG/JPEG per frame, oldest first",
+    )
+    navi: str | int | list[float] = Field(
+        description="navigation command: class name, class index, or one-hot vector"
+    )
+    ego_state: dict[str, float] | list[float] = Field(
+        description="ego state: named fields (GET /model) or a vector in that order"
+    )
+    candidates: ArrayJSON | None = Field(
+        None, description="(K, T, 2) extra trajectories to score beside the vocabulary"
+    )
+
+
+class Waypoint(BaseModel):
+    t: float = Field(description="seconds from now")
+    x: float = Field(description="metres forward")
+    y: float = Field(description="metres left")
+
+
+class RankedTrajectory(BaseModel):
+    rank: int = Field(description="1 = most probable")
+    source: Literal["vocabulary", "candidate"]
+    index: int = Field(description="vocabulary index, or candidate position in the request")
+    probability: float
+    waypoints: list[Waypoint]
+
+
+class Confidence(BaseModel):
+    top1: float = Field(description="probability of the best trajectory")
+    margin: float = Field(description="top-1 minus top-2 probability")
+    normalized_entropy: float = Field(
+        description="entropy of the distribution / log(N): 0 certain, 1 uniform"
+    )
+
+
+class Decision(BaseModel):
+    planner: Literal["learned", "fallback"] = Field(
+        description="fallback: hand over to the rule-based planner"
+    )
+    threshold: float
+    reason: str
+
+
+class ModelRef(BaseModel):
+    name: str
+    version: str
+    checksum: str
+
+
+class Timings(BaseModel):
+    queue_ms: float
+    decode_ms: float
+    encoder_ms: float = Field(description="0 for an encoded scene")
+    planner_ms: float
+    encode_ms: float
+    total_ms: float
+    batch_size: int = Field(description="requests in the micro-batch this one ran in")
+
+
+class PlanResponse(BaseModel):
+    request_id: str
+    trajectories: list[RankedTrajectory]
+    confidence: Confidence
+    decision: Decision
+    model: ModelRef
+    timings: Timings
+    distribution: list[float] | None = Field(
+        None, description="probability per vocabulary entry, when asked for"
+    )
+
+
+class ErrorBody(BaseModel):
+    code: int = Field(description="HTTP status")
+    type: str = Field(
+        description="validation_error, overloaded, deadline_exceeded, not_ready, payload_too_large, internal_error, ..."
+    )
+    message: str
+    field: str | None = Field(None, description="the offending input, for validation errors")
+    request_id: str | None = None
+
+
+class ErrorEnvelope(BaseModel):
+    error: ErrorBody
+
+
+class GroupSpec(BaseModel):
+    name: str
+    default_size: int
+    d_model: int
+
+
+class ModelSummary(BaseModel):
+    name: str
+    version: str
+    checksum: str
+    vocabulary_size: int
+    num_waypoints: int
+    dt: float
+    navi_classes: list[str]
+    ego_state_fields: list[str]
+    scene_groups: list[GroupSpec]
+    image_shape: list[int] = Field(description="(history, H, W) uint8 sensor stack")
+    planner_inputs: list[dict]
+    encoder_inputs: list[dict]
+    parity: dict
+    vocabulary: list | None = Field(None, description="(N, T, 2) trajectories, with ?vocabulary=true")
+
+
+class Health(BaseModel):
+    status: str
+
+
+# Open Inference Protocol v2 (KServe / Triton) -------------------------------------------------
+
+
+class V2Tensor(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    name: str
+    shape: list[int]
+    datatype: str = Field(description="BOOL, UINT8, INT32, INT64, FP16, FP32, FP64")
+    parameters: dict[str, Any] | None = None
+    data: list[Any] | None = Field(
+        None, description="row-major flattened (or nested) values; absent with binary_data_size"
+    )
+
+
+class V2RequestedOutput(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    name: str
+    parameters: dict[str, Any] | None = None
+
+
+class V2InferRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    id: str | None = None
+    parameters: dict[str, Any] | None = None
+    inputs: list[V2Tensor]
+    outputs: list[V2RequestedOutput] | None = None
+
+
+class V2InferResponse(BaseModel):
+    model_name: str
+    model_version: str
+    id: str | None = None
+    parameters: dict[str, Any] | None = None
+    outputs: list[V2Tensor]
+
+
+class V2TensorMeta(BaseModel):
+    name: str
+    datatype: str
+    shape: list[int]
+
+
+class V2ModelMetadata(BaseModel):
+    name: str
+    versions: list[str]
+    platform: str
+    inputs: list[V2TensorMeta]
+    outputs: list[V2TensorMeta]

@@ -1,0 +1,72 @@
+"""Service settings: one pydantic-settings object, from CLI flags and VADV2_* environment
+variables, validated at start-up."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from pydantic import Field, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+def default_model_dir() -> Path:
+    """The shipped default model: the newest version under service/model_repository/vadv2."""
+    root = Path(__file__).resolve().parent / "model_repository" / "vadv2"
+    versions = sorted(
+        (p for p in root.glob("*") if p.is_dir() and p.name.isdigit()), key=lambda p: int(p.name)
+    )
+    return versions[-1] if versions else root / "1"
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="VADV2_", extra="forbid")
+
+    host: str = Field("127.0.0.1", description="interface to bind")
+    port: int = Field(8000, ge=1, le=65535, description="TCP port")
+    model_dir: Path = Field(
+        default_factory=default_model_dir, description="exported model directory (vadv2-export output)"
+    )
+    planner_variant: str = Field(
+        "fp32", pattern="^(fp32|int8)$", description="planner graph: fp32 or int8 (if exported)"
+    )
+    threads: int = Field(0, ge=0, le=256, description="onnxruntime intra-op threads (0: all cores)")
+    max_batch_size: int = Field(4, ge=1, le=256, description="largest micro-batch")
+    max_queue_delay_ms: float = Field(
+        2.0, ge=0, le=1000, description="how long the batcher waits to fill a batch"
+    )
+    max_queue_size: int = Field(
+        64, ge=1, le=100_000, description="queued requests beyond which new ones get 429"
+    )
+    deadline_ms: float = Field(
+        2000.0, gt=0, le=600_000, description="default per-request deadline (504 when exceeded)"
+    )
+    confidence_threshold: float = Field(
+        0.02, ge=0, le=1, description="top-1 probability below which the decision is fallback"
+    )
+    threshold_min: float = Field(0.0, ge=0, le=1, description="lowest threshold a request may ask for")
+    threshold_max: float = Field(0.5, ge=0, le=1, description="highest threshold a request may ask for")
+    max_top_k: int = Field(64, ge=1, le=4096, description="largest top_k a request may ask for")
+    max_candidates: int = Field(
+        256, ge=0, le=4096, description="largest number of extra candidate trajectories per request"
+    )
+    max_body_bytes: int = Field(16 << 20, ge=1024, description="request body size limit")
+    warmup_runs: int = Field(3, ge=0, le=100, description="inference runs before readiness")
+    log_level: str = Field("info", pattern="^(debug|info|warning|error)$", description="log level")
+
+    @model_validator(mode="after")
+    def _check(self) -> Settings:
+        if not self.threshold_min <= self.confidence_threshold <= self.threshold_max:
+            raise ValueError(
+                f"confidence_threshold={self.confidence_threshold} must lie within [threshold_min, threshold_max] = "
+                f"[{self.threshold_min}, {self.threshold_max}]"
+            )
+        if not (self.model_dir / "manifest.json").is_file():
+            raise ValueError(
+                f"model_dir={self.model_dir} has no manifest.json: point it at a vadv2-export output directory"
+            )
+        return self
+
+    @property
+    def intra_op_threads(self) -> int:
+        return self.threads or (os.cpu_count() or 1)

@@ -1,0 +1,127 @@
+import json
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+import torch
+
+from vadv2.exporter.export import main as export_main
+from vadv2.exporter.export import sha256
+from vadv2.models.checkpoint import load_checkpoint
+
+
+@pytest.fixture(scope="module")
+def exported(tiny_model_dir):
+    return tiny_model_dir
+
+
+def _ancestors(graph, node_name_to_node, output_names, input_names):
+    """Graph inputs reachable backwards from the given tensor names."""
+    producers = {o: n for n in graph.node for o in n.output}
+    seen, stack, found = set(), list(output_names), set()
+    while stack:
+        t = stack.pop()
+        if t in seen:
+            continue
+        seen.add(t)
+        if t in input_names:
+            found.add(t)
+        if t in producers:
+            stack.extend(producers[t].input)
+    return found
+
+
+def test_directory_layout_and_manifest(exported, tiny_checkpoint):
+    manifest = json.loads((exported / "manifest.json").read_text())
+    assert manifest["name"] == "vadv2" and manifest["version"] == "1"
+    for key in ("planner", "encoder", "vocabulary", "planner_int8", "planner_optimized", "encoder_optimized"):
+        entry = manifest["files"][key]
+        assert sha256(exported / entry["path"]) == entry["sha256"]
+    assert manifest["source_checkpoint"]["sha256"] == sha256(tiny_checkpoint)
+    assert manifest["ego_state_fields"][0] == "speed" and "follow_lane" in manifest["navi_classes"]
+    assert {s["name"] for s in manifest["planner"]["inputs"]} >= {
+        "agent_tokens",
+        "agent_mask",
+        "navi",
+        "ego_state",
+        "candidates",
+    }
+    assert manifest["versions"]["onnxruntime"] and manifest["opset"] >= 17
+    parity = manifest["parity"]
+    assert parity["source"] == "validation samples"
+    assert (
+        parity["planner_fp32"]["top1_agreement"] == 1.0
+        and parity["planner_fp32"]["max_abs_logit_diff"] < 1e-3
+    )
+    assert 0 <= parity["planner_int8"]["top1_agreement"] <= 1
+    vocab = np.load(exported / "vocabulary.npy")
+    model, _ = load_checkpoint(tiny_checkpoint)
+    np.testing.assert_array_equal(vocab, model.vocabulary.numpy())
+
+
+def test_planner_graph_encodes_no_vocabulary_at_run_time(exported):
+    model = onnx.load(str(exported / "planner.onnx"))
+    graph = model.graph
+    inputs = {i.name for i in graph.input}
+    trig = [n for n in graph.node if n.op_type in ("Sin", "Cos")]
+    # Sinusoids exist only for the run-time candidates: every one depends on that input alone.
+    for node in trig:
+        assert _ancestors(graph, None, node.input, inputs) == {"candidates"}, node.name
+    # The vocabulary's embeddings are a constant of the graph.
+    n, d = 64, 32
+    shapes = [tuple(init.dims) for init in graph.initializer]
+    assert (n, d) in shapes
+
+
+def test_dynamic_batch_and_token_counts(exported, tiny):
+    sess = ort.InferenceSession(str(exported / "planner.onnx"), providers=["CPUExecutionProvider"])
+    rng = np.random.default_rng(0)
+    for b, m, k in [(1, 3, 0), (5, 11, 4)]:
+        feeds = {"navi": np.eye(len(tiny.navi_classes), dtype=np.float32)[[0] * b], "ego_state": rng.normal(size=(b, 5)).astype(np.float32),
+                 "candidates": rng.normal(size=(b, k, tiny.num_waypoints, 2)).astype(np.float32)}  # fmt: skip
+        for g in tiny.active_groups:
+            feeds[f"{g.name}_tokens"] = rng.normal(size=(b, m, tiny.d_model)).astype(np.float32)
+            feeds[f"{g.name}_mask"] = np.ones((b, m), bool)
+        logits, probs, cand_logits, cand_probs = sess.run(None, feeds)
+        assert logits.shape == (b, tiny.vocab_size) and cand_logits.shape == (b, k)
+        np.testing.assert_allclose(probs.sum(-1) + cand_probs.sum(-1), 1.0, rtol=1e-5)
+
+
+def test_candidate_equal_to_vocabulary_entry_scores_the_same(exported, tiny):
+    sess = ort.InferenceSession(str(exported / "planner.onnx"), providers=["CPUExecutionProvider"])
+    vocab = np.load(exported / "vocabulary.npy")
+    rng = np.random.default_rng(1)
+    feeds = {"navi": np.eye(len(tiny.navi_classes), dtype=np.float32)[[0, 1]], "ego_state": rng.normal(size=(2, 5)).astype(np.float32),
+             "candidates": np.stack([vocab[[3, 10]], vocab[[7, 7]]])}  # fmt: skip
+    for g in tiny.active_groups:
+        feeds[f"{g.name}_tokens"] = rng.normal(size=(2, 6, tiny.d_model)).astype(np.float32)
+        feeds[f"{g.name}_mask"] = np.ones((2, 6), bool)
+    logits, probs, cand_logits, cand_probs = sess.run(None, feeds)
+    np.testing.assert_allclose(cand_logits[0], logits[0, [3, 10]], rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(cand_probs[1], probs[1, [7, 7]], rtol=1e-4, atol=1e-6)
+
+
+def test_encoder_graph_matches_pytorch(exported, tiny_checkpoint, tiny):
+    model, _ = load_checkpoint(tiny_checkpoint)
+    images = np.random.default_rng(2).integers(
+        0, 256, (3, tiny.image_history, tiny.image_height, tiny.image_width), dtype=np.uint8
+    )
+    sess = ort.InferenceSession(str(exported / "encoder.opt.onnx"), providers=["CPUExecutionProvider"])
+    out = dict(zip([o.name for o in sess.get_outputs()], sess.run(None, {"images": images}), strict=True))
+    with torch.no_grad():
+        scene, pred = model.scene_encoder(torch.from_numpy(images))
+    np.testing.assert_allclose(out["image_tokens"], scene.tokens["image"].numpy(), atol=1e-4)
+    np.testing.assert_allclose(out["agent_boxes"], pred["agent_boxes"].numpy(), atol=1e-3)
+
+
+def test_bad_inputs_give_one_line_and_nonzero_exit(tmp_path, capsys, tiny_checkpoint):
+    assert export_main([str(tmp_path / "missing.pt"), "--out", str(tmp_path)]) == 2
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"\x00garbage")
+    assert export_main([str(junk), "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and all(line.startswith("vadv2-export: error:") for line in err)
+    assert export_main([str(tiny_checkpoint), "--out", str(tmp_path), "--version", "7"]) == 0
+    assert export_main([str(tiny_checkpoint), "--out", str(tmp_path), "--version", "7"]) == 2
+    assert "already exists" in capsys.readouterr().err

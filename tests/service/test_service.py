@@ -1,0 +1,238 @@
+"""A real vadv2-serve process on loopback serving the real exported tiny model."""
+
+import base64
+import io
+import json
+from concurrent.futures import ThreadPoolExecutor
+
+import httpx
+import numpy as np
+import pytest
+
+from tests.conftest import LiveServer
+from vadv2.service.tensors import to_base64, write_safetensors
+
+
+@pytest.fixture(scope="module")
+def info(live_server):
+    return httpx.get(live_server.url + "/model").json()
+
+
+def scene_request(info, seed=0, **extra):
+    rng = np.random.default_rng(seed)
+    d = info["scene_groups"][0]["d_model"]
+    scene = {
+        g["name"]: {"tokens": rng.normal(size=(g["default_size"], d)).round(4).tolist()}
+        for g in info["scene_groups"]
+    }
+    ego = dict(zip(info["ego_state_fields"], [22.0, 0.1, 0.0, 0.0, 0.0], strict=True))
+    return {"scene": scene, "navi": "follow_lane", "ego_state": ego, **extra}
+
+
+def images_array(info, seed=0):
+    return np.random.default_rng(seed).integers(0, 256, info["image_shape"], dtype=np.uint8)
+
+
+def post(server, body, **kw):
+    return httpx.post(server.url + "/plan", json=body, timeout=30, **kw)
+
+
+def test_health_ready_and_model(live_server, info):
+    assert httpx.get(live_server.url + "/healthz").json() == {"status": "alive"}
+    assert httpx.get(live_server.url + "/readyz").status_code == 200
+    assert info["vocabulary_size"] == 64 and info["navi_classes"][0] == "follow_lane"
+    assert "vocabulary" not in info
+    full = httpx.get(live_server.url + "/model", params={"vocabulary": "true"}).json()
+    assert np.asarray(full["vocabulary"]).shape == (64, info["num_waypoints"], 2)
+
+
+def test_plan_from_encoded_scene(live_server, info):
+    r = post(live_server, scene_request(info, top_k=3, request_id="abc"))
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["request_id"] == "abc" and len(body["trajectories"]) == 3
+    probs = [t["probability"] for t in body["trajectories"]]
+    assert probs == sorted(probs, reverse=True) and body["confidence"]["top1"] == probs[0]
+    assert body["confidence"]["margin"] == pytest.approx(probs[0] - probs[1])
+    assert 0 <= body["confidence"]["normalized_entropy"] <= 1
+    wp = body["trajectories"][0]["waypoints"]
+    assert [w["t"] for w in wp] == [0.5, 1.0, 1.5, 2.0, 2.5, 3.0]
+    assert body["decision"]["planner"] in ("learned", "fallback") and body["model"]["checksum"]
+    assert body["timings"]["total_ms"] > 0 and body["timings"]["encoder_ms"] == 0
+
+
+def test_json_lists_base64_and_safetensors_agree(live_server, info):
+    req = scene_request(info, seed=3, return_distribution=True)
+    ref = post(live_server, req).json()
+    b64 = json.loads(json.dumps(req))
+    for g in b64["scene"].values():
+        g["tokens"] = to_base64(np.asarray(g["tokens"], np.float32))
+    via_b64 = post(live_server, b64).json()
+    tensors = {f"{g}_tokens": np.asarray(v["tokens"], np.float32) for g, v in req["scene"].items()}
+    tensors["ego_state"] = np.asarray(list(req["ego_state"].values()), np.float32)
+    body = write_safetensors(tensors, {"navi": "follow_lane", "return_distribution": "true"})
+    via_bin = httpx.post(
+        live_server.url + "/plan", content=body, headers={"content-type": "application/x-safetensors"}
+    ).json()
+    for other in (via_b64, via_bin):
+        assert [t["index"] for t in other["trajectories"]] == [t["index"] for t in ref["trajectories"]]
+        np.testing.assert_allclose(other["distribution"], ref["distribution"], rtol=1e-5, atol=1e-7)
+
+
+def test_padding_tokens_change_nothing(live_server, info):
+    req = scene_request(info, seed=4, return_distribution=True)
+    ref = post(live_server, req).json()["distribution"]
+    padded = json.loads(json.dumps(req))
+    agent = padded["scene"]["agent"]
+    n = len(agent["tokens"])
+    agent["tokens"] = agent["tokens"] + [[99.0] * len(agent["tokens"][0])] * 3
+    agent["mask"] = [True] * n + [False] * 3
+    np.testing.assert_allclose(post(live_server, padded).json()["distribution"], ref, rtol=1e-5, atol=1e-7)
+
+
+def test_plan_from_images_array_and_png(live_server, info):
+    from PIL import Image
+
+    frames = images_array(info, seed=5)
+    r1 = post(live_server, {"images": to_base64(frames), "navi": 0, "ego_state": [20, 0, 0, 0, 0]})
+    assert r1.status_code == 200, r1.text
+    pngs = []
+    for f in frames:
+        buf = io.BytesIO()
+        Image.fromarray(f).save(buf, format="PNG")
+        pngs.append(base64.b64encode(buf.getvalue()).decode())
+    r2 = post(live_server, {"images": pngs, "navi": 0, "ego_state": [20, 0, 0, 0, 0]})
+    assert r2.status_code == 200, r2.text
+    assert r1.json()["trajectories"][0]["index"] == r2.json()["trajectories"][0]["index"]
+    assert r2.json()["timings"]["encoder_ms"] > 0
+
+
+def test_candidates_are_scored_beside_the_vocabulary(live_server, info):
+    vocab = np.asarray(
+        httpx.get(live_server.url + "/model", params={"vocabulary": "true"}).json()["vocabulary"]
+    )
+    req = scene_request(info, seed=6, top_k=5, return_distribution=True)
+    base = post(live_server, req).json()
+    best = base["trajectories"][0]["index"]
+    req["candidates"] = vocab[[best]].tolist()
+    body = post(live_server, req).json()
+    cands = [t for t in body["trajectories"] if t["source"] == "candidate"]
+    assert len(cands) == 1 and cands[0]["index"] == 0
+    # A copy of the best vocabulary entry scores the same as it.
+    assert cands[0]["probability"] == pytest.approx(body["distribution"][best], rel=1e-4)
+
+
+@pytest.mark.parametrize(
+    "change, field",
+    [
+        ({"navi": "fly"}, "navi"),
+        ({"navi": 17}, "navi"),
+        ({"ego_state": {"speed": 1.0}}, "ego_state"),
+        ({"ego_state": [1.0, 2.0]}, "ego_state"),
+        ({"top_k": 0}, "top_k"),
+        ({"top_k": 100000}, "top_k"),
+        ({"confidence_threshold": 0.99}, "confidence_threshold"),
+        ({"unexpected": 1}, "unexpected"),
+        ({"candidates": [[[0.0, 0.0]]]}, "candidates"),
+    ],
+)
+def test_bad_fields_get_422_naming_the_field(live_server, info, change, field):
+    r = post(live_server, {**scene_request(info), **change})
+    assert r.status_code == 422, r.text
+    err = r.json()["error"]
+    assert err["type"] == "validation_error" and field in (err["field"] or "") and err["message"]
+
+
+def test_bad_tensors_are_refused(live_server, info):
+    req = scene_request(info)
+    req["scene"]["map"]["tokens"][0][0] = float("nan")
+    r = httpx.post(
+        live_server.url + "/plan",
+        content=json.dumps(req).replace("NaN", "NaN"),
+        headers={"content-type": "application/json"},
+    )
+    assert r.status_code == 422 and "NaN" in r.json()["error"]["message"]
+    req = scene_request(info)
+    req["scene"]["map"]["tokens"] = [[1.0, 2.0]]
+    r = post(live_server, req)
+    assert r.status_code == 422 and r.json()["error"]["field"] == "scene.map.tokens"
+    req = scene_request(info)
+    del req["scene"]["agent"]
+    assert post(live_server, req).status_code == 422
+    r = post(
+        live_server,
+        {"images": ["bm90IGFuIGltYWdl"] * info["image_shape"][0], "navi": 0, "ego_state": [1, 0, 0, 0, 0]},
+    )
+    assert r.status_code == 422 and "corrupt" in r.json()["error"]["message"]
+    r = post(
+        live_server,
+        {"images": to_base64(np.zeros((2, 3, 4), np.uint8)), "navi": 0, "ego_state": [1, 0, 0, 0, 0]},
+    )
+    assert r.status_code == 422 and r.json()["error"]["field"] == "images"
+    r = httpx.post(
+        live_server.url + "/plan",
+        content=b"\x05\x00\x00\x00\x00\x00\x00\x00{bad}",
+        headers={"content-type": "application/x-safetensors"},
+    )
+    assert r.status_code == 422
+    r = httpx.post(
+        live_server.url + "/plan", content=b"{not json", headers={"content-type": "application/json"}
+    )
+    assert r.status_code == 400 and r.json()["error"]["type"] == "bad_request"
+    r = httpx.post(live_server.url + "/plan", content=b"x", headers={"content-type": "text/plain"})
+    assert r.status_code == 415
+    # The server is unharmed: a good request still plans.
+    assert post(live_server, scene_request(info)).status_code == 200
+
+
+def test_concurrent_requests_are_batched_and_metrics_move(live_server, info):
+    reqs = [scene_request(info, seed=s) for s in range(24)]
+    with ThreadPoolExecutor(12) as pool:
+        responses = list(pool.map(lambda r: post(live_server, r), reqs))
+    assert all(r.status_code == 200 for r in responses)
+    assert max(r.json()["timings"]["batch_size"] for r in responses) > 1
+    # Batched answers equal unbatched ones.
+    alone = post(live_server, reqs[7]).json()
+    assert [t["index"] for t in alone["trajectories"]] == [
+        t["index"] for t in responses[7].json()["trajectories"]
+    ]
+    text = httpx.get(live_server.url + "/metrics").text
+    assert 'vadv2_request_duration_seconds_count{route="/plan",status_class="2xx"}' in text
+    assert (
+        "vadv2_batch_size_bucket" in text
+        and 'vadv2_inference_duration_seconds_count{stage="planner"}' in text
+    )
+    assert (
+        "vadv2_decisions_total{decision=" in text
+        and 'route="/metrics"' not in text
+        and 'route="/healthz"' not in text
+    )
+
+
+def test_openapi_documents_plan_and_errors(live_server):
+    spec = httpx.get(live_server.url + "/openapi.json").json()
+    plan = spec["paths"]["/plan"]["post"]
+    assert {"422", "429", "504"} <= set(plan["responses"])
+    assert "application/x-safetensors" in plan["requestBody"]["content"]
+
+
+def test_overload_gets_429_with_retry_after_and_deadlines_504(tiny_model_dir):
+    server = LiveServer(tiny_model_dir, max_queue_size=1, max_batch_size=1, max_queue_delay_ms=0)
+    try:
+        info = httpx.get(server.url + "/model").json()
+        req = scene_request(
+            info, candidates=np.zeros((200, 6, 2)).tolist()
+        )  # slower requests keep the queue full
+        with ThreadPoolExecutor(16) as pool:
+            responses = list(pool.map(lambda _: post(server, req), range(48)))
+        codes = [r.status_code for r in responses]
+        assert 200 in codes and 429 in codes and set(codes) <= {200, 429}
+        refused = next(r for r in responses if r.status_code == 429)
+        assert int(refused.headers["retry-after"]) >= 1 and refused.json()["error"]["type"] == "overloaded"
+        assert 'vadv2_rejections_total{reason="queue_full"}' in httpx.get(server.url + "/metrics").text
+        r = post(server, scene_request(info, deadline_ms=0.001))
+        assert r.status_code == 504 and r.json()["error"]["type"] == "deadline_exceeded"
+        assert post(server, scene_request(info)).status_code == 200
+    finally:
+        log = server.stop()
+    assert "Traceback" not in log
