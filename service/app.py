@@ -24,6 +24,7 @@ from .pipeline import InputError, decode, encode
 from .protocol import ErrorBody, ErrorEnvelope, GroupSpec, Health, ModelSummary, PlanRequest, PlanResponse
 from .settings import Settings
 from .tensors import TensorError, read_safetensors
+from .v2 import build_router
 
 log = logging.getLogger("vadv2.service")
 
@@ -285,6 +286,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             image_shape=list(info.spec.image_shape), planner_inputs=m["planner"]["inputs"], encoder_inputs=m["encoder"]["inputs"],
             parity=m.get("parity", {}), vocabulary=info.vocabulary.tolist() if vocabulary else None,
         )  # fmt: skip
+
+    app.include_router(build_router(get_state, ServiceError))
 
     @app.get("/metrics", include_in_schema=False)
     async def metrics(st: StateDep):

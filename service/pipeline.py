@@ -65,7 +65,7 @@ class PlanJob:
 # ---------------------------------------------------------------------------------------- decode
 
 
-def _array(name: str, value: Any, dtype: str, ndim: int, max_elements: int = 1 << 24) -> np.ndarray:
+def parse_array(name: str, value: Any, dtype: str, ndim: int, max_elements: int = 1 << 24) -> np.ndarray:
     try:
         arr = value if isinstance(value, np.ndarray) else from_json_value(name, value, dtype, max_elements)
     except TensorError as exc:
@@ -87,14 +87,14 @@ def _array(name: str, value: Any, dtype: str, ndim: int, max_elements: int = 1 <
     return arr
 
 
-def _scene_group(info: ModelInfo, name: str, tokens: Any, mask: Any) -> tuple[np.ndarray, np.ndarray]:
-    t = _array(f"scene.{name}.tokens", tokens, "float32", 2)
+def parse_scene_group(info: ModelInfo, name: str, tokens: Any, mask: Any) -> tuple[np.ndarray, np.ndarray]:
+    t = parse_array(f"scene.{name}.tokens", tokens, "float32", 2)
     if t.shape[1] != info.d_model or t.shape[0] > MAX_TOKENS_PER_GROUP:
         raise InputError(
             f"scene.{name}.tokens",
             f"expected shape (M, {info.d_model}) with M <= {MAX_TOKENS_PER_GROUP}, got {list(t.shape)}",
         )
-    m = np.ones(len(t), bool) if mask is None else _array(f"scene.{name}.mask", mask, "bool", 1)
+    m = np.ones(len(t), bool) if mask is None else parse_array(f"scene.{name}.mask", mask, "bool", 1)
     if m.shape != (len(t),):
         raise InputError(
             f"scene.{name}.mask", f"expected shape ({len(t)},) to match the tokens, got {list(m.shape)}"
@@ -115,12 +115,12 @@ def _scene(
         out = {}
         for g in names:
             if g in given:
-                out[g] = _scene_group(info, g, given[g].tokens, given[g].mask)
+                out[g] = parse_scene_group(info, g, given[g].tokens, given[g].mask)
             else:
-                out[g] = _scene_group(info, g, arrays[f"{g}_tokens"], arrays.get(f"{g}_mask"))
+                out[g] = parse_scene_group(info, g, arrays[f"{g}_tokens"], arrays.get(f"{g}_mask"))
         return out
     flat = arrays.get("scene_tokens", req.scene_tokens)
-    t, m = _scene_group(info, "scene_tokens", flat, arrays.get("scene_mask", req.scene_mask))
+    t, m = parse_scene_group(info, "scene_tokens", flat, arrays.get("scene_mask", req.scene_mask))
     total = sum(size for _, size in info.groups)
     if len(t) != total:
         raise InputError(
@@ -147,7 +147,7 @@ def _images(info: ModelInfo, value: Any) -> np.ndarray:
                 for i, v in enumerate(value)
             ]
         )
-    arr = _array("images", value, "uint8", 3)
+    arr = parse_array("images", value, "uint8", 3)
     try:
         return spec.images(arr)
     except FeatureError as exc:
@@ -179,11 +179,11 @@ def _decode_image(name: str, b64: str, height: int, width: int) -> np.ndarray:
         raise InputError(name, "corrupt or unreadable image data") from None
 
 
-def _navi(info: ModelInfo, value: Any) -> np.ndarray:
+def parse_navi(info: ModelInfo, value: Any) -> np.ndarray:
     if isinstance(value, np.ndarray) and value.ndim == 0:
         value = value.item()
     if isinstance(value, (list, np.ndarray)):
-        v = _array("navi", value, "float32", 1)
+        v = parse_array("navi", value, "float32", 1)
         c = len(info.spec.navi_classes)
         if v.shape != (c,) or (v < 0).any() or abs(float(v.sum()) - 1.0) > 1e-3:
             raise InputError(
@@ -227,7 +227,7 @@ def decode(
     if cand_value is None:
         candidates = np.zeros((0, t, 2), np.float32)
     else:
-        candidates = _array("candidates", cand_value, "float32", 3)
+        candidates = parse_array("candidates", cand_value, "float32", 3)
         if candidates.shape[1:] != (t, 2) or len(candidates) > settings.max_candidates:
             raise InputError(
                 "candidates",
@@ -238,7 +238,7 @@ def decode(
     deadline_ms = req.deadline_ms or settings.deadline_ms
     return PlanJob(
         request_id=req.request_id or uuid.uuid4().hex,
-        navi=_navi(info, arrays.get("navi", req.navi)),
+        navi=parse_navi(info, arrays.get("navi", req.navi)),
         ego_state=ego,
         candidates=candidates,
         scene=_scene(info, req, arrays) if has_scene else None,
