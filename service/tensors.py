@@ -2,7 +2,8 @@
 format (https://huggingface.co/docs/safetensors: 8-byte little-endian header length, a JSON header
 of {name: {dtype, shape, data_offsets}} plus "__metadata__", then the raw buffers). safetensors is
 a standard that carries no code, so parsing it is safe; it is implemented here with numpy alone so
-the service needs no extra package. Every decoder raises TensorError naming the field."""
+the service needs no extra package. Every decoder raises TensorError naming the field. The
+writers live in the client SDK (vadv2_client.codec): each side owns one direction."""
 
 from __future__ import annotations
 
@@ -25,7 +26,6 @@ DTYPES = {
     "U8": "u1",
     "BOOL": "?",
 }
-NAMES = {np.dtype(v): k for k, v in DTYPES.items()}
 JSON_DTYPES = {
     "float32": "<f4",
     "float64": "<f8",
@@ -89,23 +89,6 @@ def from_base64(field: str, value: dict, max_elements: int) -> np.ndarray:
     return np.frombuffer(raw, dtype=dtype).reshape(shape)
 
 
-JSON_NAMES = {np.dtype(v): k for k, v in JSON_DTYPES.items()}
-
-
-def _little_endian(arr: np.ndarray) -> np.ndarray:
-    arr = np.ascontiguousarray(arr)
-    return arr.astype(arr.dtype.newbyteorder("<")) if arr.dtype.byteorder == ">" else arr
-
-
-def to_base64(arr: np.ndarray) -> dict:
-    arr = _little_endian(arr)
-    return {
-        "b64": base64.b64encode(arr.tobytes()).decode(),
-        "shape": list(arr.shape),
-        "dtype": JSON_NAMES[arr.dtype],
-    }
-
-
 def read_safetensors(body: bytes, max_elements: int) -> tuple[dict[str, np.ndarray], dict[str, str]]:
     """Parse a safetensors buffer -> (tensors, metadata), validating every offset."""
     if len(body) < 8:
@@ -147,21 +130,3 @@ def read_safetensors(body: bytes, max_elements: int) -> tuple[dict[str, np.ndarr
             )
         tensors[name] = np.frombuffer(data[start:end], dtype=dtype).reshape(shape)
     return tensors, metadata
-
-
-def write_safetensors(tensors: dict[str, np.ndarray], metadata: dict[str, str] | None = None) -> bytes:
-    header: dict = {"__metadata__": metadata} if metadata else {}
-    buffers, offset = [], 0
-    for name, arr in tensors.items():
-        arr = _little_endian(arr)
-        raw = arr.tobytes()
-        header[name] = {
-            "dtype": NAMES[arr.dtype],
-            "shape": list(arr.shape),
-            "data_offsets": [offset, offset + len(raw)],
-        }
-        buffers.append(raw)
-        offset += len(raw)
-    head = json.dumps(header, separators=(",", ":")).encode()
-    head += b" " * (-len(head) % 8)  # the format pads the header to an 8-byte boundary
-    return struct.pack("<Q", len(head)) + head + b"".join(buffers)

@@ -8,9 +8,9 @@ from concurrent.futures import ThreadPoolExecutor
 import httpx
 import numpy as np
 import pytest
+from vadv2_client.codec import to_base64, write_safetensors
 
 from tests.conftest import LiveServer
-from vadv2.service.tensors import to_base64, write_safetensors
 
 
 @pytest.fixture(scope="module")

@@ -1,0 +1,343 @@
+"""PlannerClient and AsyncPlannerClient: typed calls to vadv2-serve.
+
+Binary transport (safetensors body) by default, JSON selectable. Connection pooling through one
+httpx client, timeouts, and retries with exponential backoff and full jitter on 429 / 503 (and
+connection errors), honouring Retry-After; 4xx other than 429 is never retried.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import json
+import random
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+
+from .codec import to_base64, write_safetensors
+
+SAFETENSORS = "application/x-safetensors"
+
+
+class PlannerError(Exception):
+    """Base class; `status`, `type`, `field` and `request_id` come from the server's envelope."""
+
+    def __init__(self, message: str, status: int | None = None, type_: str | None = None, field: str | None = None,
+                 request_id: str | None = None):  # fmt: skip
+        super().__init__(message)
+        self.status, self.type, self.field, self.request_id = status, type_, field, request_id
+
+
+class ValidationError(PlannerError):
+    """422 / 400 / 413 / 415: the request is wrong; retrying will not help."""
+
+
+class OverloadedError(PlannerError):
+    """429 / 503 after every retry: the server is full or not ready."""
+
+    def __init__(self, *args, retry_after: float | None = None, **kw):
+        super().__init__(*args, **kw)
+        self.retry_after = retry_after
+
+
+class DeadlineExceededError(PlannerError):
+    """504: the request's deadline passed before the server ran it."""
+
+
+class ServerError(PlannerError):
+    """5xx: a server fault; quote `request_id` when reporting it."""
+
+
+@dataclass(frozen=True)
+class Confidence:
+    top1: float
+    margin: float
+    normalized_entropy: float
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A ranked plan. trajectories (K, T, 2) metres in the ego frame (x forward, y left);
+    times (T,) seconds; probabilities (K,)."""
+
+    request_id: str
+    trajectories: np.ndarray
+    times: np.ndarray
+    probabilities: np.ndarray
+    sources: list[str]
+    indices: np.ndarray
+    confidence: Confidence
+    decision: str
+    threshold: float
+    reason: str
+    model: dict
+    timings: dict
+    distribution: np.ndarray | None = None
+    raw: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def use_learned(self) -> bool:
+        return self.decision == "learned"
+
+    def learned_trajectory(self) -> np.ndarray | None:
+        """The top-1 trajectory (T, 2), or None when the server says fall back to the rule-based planner."""
+        return self.trajectories[0] if self.use_learned else None
+
+    @classmethod
+    def from_response(cls, body: dict) -> Plan:
+        ranked = body["trajectories"]
+        return cls(
+            request_id=body["request_id"],
+            trajectories=np.array([[[w["x"], w["y"]] for w in t["waypoints"]] for t in ranked], np.float32),
+            times=np.array([w["t"] for w in ranked[0]["waypoints"]], np.float32),
+            probabilities=np.array([t["probability"] for t in ranked], np.float32),
+            sources=[t["source"] for t in ranked], indices=np.array([t["index"] for t in ranked]),
+            confidence=Confidence(**body["confidence"]), decision=body["decision"]["planner"],
+            threshold=body["decision"]["threshold"], reason=body["decision"]["reason"], model=body["model"], timings=body["timings"],
+            distribution=None if body.get("distribution") is None else np.asarray(body["distribution"], np.float32), raw=body,
+        )  # fmt: skip
+
+
+def _raise_for(response: httpx.Response) -> None:
+    if response.status_code < 400:
+        return
+    try:
+        err = response.json()["error"]
+    except (ValueError, KeyError, TypeError):
+        err = {"message": response.text[:500], "type": None}
+    kw = dict(
+        status=response.status_code,
+        type_=err.get("type"),
+        field=err.get("field"),
+        request_id=err.get("request_id"),
+    )
+    msg = f"{response.status_code} {err.get('type')}: {err.get('message')}"
+    if response.status_code in (429, 503):
+        raise OverloadedError(msg, retry_after=_retry_after(response), **kw)
+    if response.status_code == 504:
+        raise DeadlineExceededError(msg, **kw)
+    if response.status_code >= 500:
+        raise ServerError(msg, **kw)
+    raise ValidationError(msg, **kw)
+
+
+def _retry_after(response: httpx.Response) -> float | None:
+    value = response.headers.get("retry-after")
+    try:
+        return float(value) if value is not None else None
+    except ValueError:
+        return None
+
+
+def _image_payload(images: Any) -> Any:
+    """Paths or bytes of PNG/JPEG frames -> base64 strings; a (history, H, W) uint8 array as is."""
+    if isinstance(images, np.ndarray):
+        return images
+    frames = []
+    for item in images:
+        raw = Path(item).read_bytes() if isinstance(item, (str, Path)) else bytes(item)
+        frames.append(base64.b64encode(raw).decode())
+    return frames
+
+
+@dataclass
+class _Call:
+    content: bytes
+    headers: dict[str, str]
+
+
+def build_plan_body(
+    *, scene: Mapping[str, np.ndarray | tuple[np.ndarray, np.ndarray]] | None = None, images: Any = None,
+    navi: str | int = "follow_lane", ego_state: Mapping[str, float] | Sequence[float], candidates: np.ndarray | None = None,
+    top_k: int = 5, return_distribution: bool = False, confidence_threshold: float | None = None,
+    deadline_ms: float | None = None, request_id: str | None = None, binary: bool = True,
+) -> _Call:  # fmt: skip
+    """The /plan body for an encoded scene (group -> tokens (M, D) or (tokens, mask)) or images."""
+    options = {"top_k": top_k, "return_distribution": return_distribution, "confidence_threshold": confidence_threshold,
+               "deadline_ms": deadline_ms, "request_id": request_id}  # fmt: skip
+    options = {k: v for k, v in options.items() if v is not None}
+    arrays: dict[str, np.ndarray] = {}
+    for name, value in (scene or {}).items():
+        tokens, mask = value if isinstance(value, tuple) else (value, None)
+        arrays[f"{name}_tokens"] = np.asarray(tokens, np.float32)
+        if mask is not None:
+            arrays[f"{name}_mask"] = np.asarray(mask, bool)
+    if candidates is not None:
+        arrays["candidates"] = np.asarray(candidates, np.float32)
+    image_payload = None if images is None else _image_payload(images)
+    if binary and (image_payload is None or isinstance(image_payload, np.ndarray)):
+        if isinstance(image_payload, np.ndarray):
+            arrays["images"] = np.asarray(image_payload, np.uint8)
+        # Every value JSON-encoded, strings included, so a request id "123" stays a string.
+        meta = {k: json.dumps(v) for k, v in options.items()}
+        meta["navi"] = json.dumps(navi)
+        meta["ego_state"] = json.dumps(
+            dict(ego_state) if isinstance(ego_state, Mapping) else [float(v) for v in ego_state]
+        )
+        return _Call(write_safetensors(arrays, meta), {"content-type": SAFETENSORS})
+    body: dict[str, Any] = {**options, "navi": navi,
+                            "ego_state": dict(ego_state) if isinstance(ego_state, Mapping) else [float(v) for v in ego_state]}  # fmt: skip
+    groups = {k[: -len("_tokens")] for k in arrays if k.endswith("_tokens")}
+    if groups:
+        body["scene"] = {g: {"tokens": to_base64(arrays[f"{g}_tokens"]),
+                             **({"mask": to_base64(arrays[f"{g}_mask"])} if f"{g}_mask" in arrays else {})} for g in groups}  # fmt: skip
+    if "candidates" in arrays:
+        body["candidates"] = to_base64(arrays["candidates"])
+    if image_payload is not None:
+        body["images"] = to_base64(image_payload) if isinstance(image_payload, np.ndarray) else image_payload
+    return _Call(json.dumps(body).encode(), {"content-type": "application/json"})
+
+
+@dataclass
+class RetryPolicy:
+    attempts: int = 4  # total tries, the first included
+    base_delay_s: float = 0.05
+    max_delay_s: float = 2.0
+
+    def delay(self, attempt: int, retry_after: float | None) -> float:
+        backoff = random.uniform(0, min(self.max_delay_s, self.base_delay_s * 2**attempt))  # full jitter
+        return max(backoff, min(retry_after or 0.0, self.max_delay_s))
+
+
+class _Base:
+    def __init__(self, url: str, timeout: float, retry: RetryPolicy | None, binary: bool):
+        self.url = url.rstrip("/")
+        self.timeout = timeout
+        self.retry = retry or RetryPolicy()
+        self.binary = binary
+
+    def _body(self, kwargs: dict) -> _Call:
+        kwargs.setdefault("binary", self.binary)
+        return build_plan_body(**kwargs)
+
+
+class PlannerClient(_Base):
+    """Synchronous client. Use as a context manager, or call close()."""
+
+    def __init__(self, url: str = "http://127.0.0.1:8000", timeout: float = 10.0, retry: RetryPolicy | None = None,
+                 binary: bool = True, max_connections: int = 16):  # fmt: skip
+        super().__init__(url, timeout, retry, binary)
+        self._http = httpx.Client(timeout=timeout, limits=httpx.Limits(max_connections=max_connections))
+
+    def __enter__(self) -> PlannerClient:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._http.close()
+
+    def _send(
+        self, method: str, path: str, call: _Call | None = None, params: dict | None = None
+    ) -> httpx.Response:
+        for attempt in range(self.retry.attempts):
+            try:
+                r = self._http.request(method, self.url + path, content=call.content if call else None,
+                                       headers=call.headers if call else None, params=params)  # fmt: skip
+                _raise_for(r)
+                return r
+            except (OverloadedError, httpx.TransportError) as exc:
+                if attempt == self.retry.attempts - 1:
+                    if isinstance(exc, httpx.TransportError):
+                        raise ServerError(f"cannot reach {self.url}: {exc}") from exc
+                    raise
+                time.sleep(self.retry.delay(attempt, getattr(exc, "retry_after", None)))
+        raise AssertionError("unreachable")
+
+    def plan(self, scene: Mapping[str, Any], ego_state: Mapping[str, float] | Sequence[float], navi: str | int = "follow_lane",
+             **options) -> Plan:  # fmt: skip
+        """Plan from an encoded scene: {group: tokens (M, D) float32 or (tokens, mask (M,) bool)}."""
+        return Plan.from_response(
+            self._send(
+                "POST", "/plan", self._body(dict(scene=scene, ego_state=ego_state, navi=navi, **options))
+            ).json()
+        )
+
+    def plan_images(self, images: Any, ego_state: Mapping[str, float] | Sequence[float], navi: str | int = "follow_lane",
+                    **options) -> Plan:  # fmt: skip
+        """Plan from sensor frames: a (history, H, W) uint8 array, or PNG/JPEG paths or bytes, oldest first."""
+        return Plan.from_response(
+            self._send(
+                "POST", "/plan", self._body(dict(images=images, ego_state=ego_state, navi=navi, **options))
+            ).json()
+        )
+
+    def health(self) -> bool:
+        return self._http.get(self.url + "/healthz").status_code == 200
+
+    def ready(self) -> bool:
+        try:
+            return self._http.get(self.url + "/readyz").status_code == 200
+        except httpx.TransportError:
+            return False
+
+    def model_info(self, vocabulary: bool = False) -> dict:
+        return self._send("GET", "/model", params={"vocabulary": str(vocabulary).lower()}).json()
+
+
+class AsyncPlannerClient(_Base):
+    """asyncio client with the same methods as PlannerClient."""
+
+    def __init__(self, url: str = "http://127.0.0.1:8000", timeout: float = 10.0, retry: RetryPolicy | None = None,
+                 binary: bool = True, max_connections: int = 64):  # fmt: skip
+        super().__init__(url, timeout, retry, binary)
+        self._http = httpx.AsyncClient(timeout=timeout, limits=httpx.Limits(max_connections=max_connections))
+
+    async def __aenter__(self) -> AsyncPlannerClient:
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        await self.close()
+
+    async def close(self) -> None:
+        await self._http.aclose()
+
+    async def _send(
+        self, method: str, path: str, call: _Call | None = None, params: dict | None = None
+    ) -> httpx.Response:
+        for attempt in range(self.retry.attempts):
+            try:
+                r = await self._http.request(method, self.url + path, content=call.content if call else None,
+                                             headers=call.headers if call else None, params=params)  # fmt: skip
+                _raise_for(r)
+                return r
+            except (OverloadedError, httpx.TransportError) as exc:
+                if attempt == self.retry.attempts - 1:
+                    if isinstance(exc, httpx.TransportError):
+                        raise ServerError(f"cannot reach {self.url}: {exc}") from exc
+                    raise
+                await asyncio.sleep(self.retry.delay(attempt, getattr(exc, "retry_after", None)))
+        raise AssertionError("unreachable")
+
+    async def plan(
+        self, scene: Mapping[str, Any], ego_state, navi: str | int = "follow_lane", **options
+    ) -> Plan:
+        r = await self._send(
+            "POST", "/plan", self._body(dict(scene=scene, ego_state=ego_state, navi=navi, **options))
+        )
+        return Plan.from_response(r.json())
+
+    async def plan_images(self, images: Any, ego_state, navi: str | int = "follow_lane", **options) -> Plan:
+        r = await self._send(
+            "POST", "/plan", self._body(dict(images=images, ego_state=ego_state, navi=navi, **options))
+        )
+        return Plan.from_response(r.json())
+
+    async def health(self) -> bool:
+        return (await self._http.get(self.url + "/healthz")).status_code == 200
+
+    async def ready(self) -> bool:
+        try:
+            return (await self._http.get(self.url + "/readyz")).status_code == 200
+        except httpx.TransportError:
+            return False
+
+    async def model_info(self, vocabulary: bool = False) -> dict:
+        return (await self._send("GET", "/model", params={"vocabulary": str(vocabulary).lower()})).json()

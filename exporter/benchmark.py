@@ -1,0 +1,152 @@
+"""Planner latency: PyTorch eager vs onnxruntime fp32 vs int8, and FLOP utilisation against this
+machine's measured matmul peak. A benchmark, not a test: it prints a table (and --json).
+
+    python -m vadv2.exporter.benchmark MODEL_DIR CHECKPOINT [--threads 2] [--runs 30]
+
+FLOPs are counted by PyTorch's FlopCounterMode on the graph's own computation (the vocabulary
+tokens precomputed, as exported); the peak is the best of large fp32 MatMuls run by onnxruntime
+itself with the same thread count, so utilisation compares like with like.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import torch
+from onnx import TensorProto, helper
+from torch.utils.flop_counter import FlopCounterMode
+
+from vadv2.models.checkpoint import load_checkpoint
+from vadv2.models.scene_tokens import SceneTokens
+
+
+def session(path: Path, threads: int) -> ort.InferenceSession:
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = threads
+    opts.inter_op_num_threads = 1
+    return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+
+
+def median_ms(fn, runs: int, warmup: int = 3) -> float:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(runs):
+        t = time.perf_counter()
+        fn()
+        times.append((time.perf_counter() - t) * 1000)
+    return statistics.median(times)
+
+
+def matmul_peak_gflops(threads: int, tmp: Path, runs: int) -> float:
+    """Best fp32 GFLOP/s of onnxruntime MatMuls of the planner's sizes and larger."""
+    best = 0.0
+    for m, k, n in [(4096, 256, 512), (8192, 512, 512), (4096, 1024, 1024)]:
+        a = helper.make_tensor_value_info("a", TensorProto.FLOAT, [m, k])
+        b = helper.make_tensor(
+            "b",
+            TensorProto.FLOAT,
+            [k, n],
+            np.random.default_rng(0).normal(size=(k, n)).astype(np.float32).ravel(),
+        )
+        y = helper.make_tensor_value_info("y", TensorProto.FLOAT, [m, n])
+        graph = helper.make_graph([helper.make_node("MatMul", ["a", "b"], ["y"])], "mm", [a], [y], [b])
+        path = tmp / f"mm_{m}_{k}_{n}.onnx"
+        onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), str(path))
+        sess = session(path, threads)
+        x = np.random.default_rng(1).normal(size=(m, k)).astype(np.float32)
+        ms = median_ms(lambda sess=sess, x=x: sess.run(None, {"a": x}), runs)
+        best = max(best, 2 * m * k * n / (ms / 1000) / 1e9)
+    return best
+
+
+def planner_feeds(model, b: int) -> tuple[dict, SceneTokens, torch.Tensor, torch.Tensor]:
+    c = model.config
+    g = torch.Generator().manual_seed(0)
+    tokens = {grp.name: torch.randn(b, grp.size, c.d_model, generator=g) for grp in c.active_groups}
+    masks = {k: torch.ones(v.shape[:2], dtype=torch.bool) for k, v in tokens.items()}
+    navi = torch.zeros(b, len(c.navi_classes))
+    navi[:, 0] = 1
+    ego = torch.randn(b, len(c.ego_state_fields), generator=g)
+    feeds = {
+        "navi": navi.numpy(),
+        "ego_state": ego.numpy(),
+        "candidates": np.zeros((b, 0, c.num_waypoints, 2), np.float32),
+    }
+    for k in tokens:
+        feeds[f"{k}_tokens"], feeds[f"{k}_mask"] = tokens[k].numpy(), masks[k].numpy()
+    return feeds, SceneTokens(tokens, masks), navi, ego
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        prog="python -m vadv2.exporter.benchmark", description=__doc__.split("\n\n")[0]
+    )
+    p.add_argument("model_dir", help="vadv2-export output directory")
+    p.add_argument("checkpoint", help="the checkpoint it was exported from (for the PyTorch eager column)")
+    p.add_argument("--threads", type=int, default=2, help="threads for every engine (default 2)")
+    p.add_argument(
+        "--runs", type=int, default=30, help="timed runs per cell; the median is reported (default 30)"
+    )
+    p.add_argument("--json", help="also write the figures here")
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    model_dir = Path(args.model_dir)
+    manifest = json.loads((model_dir / "manifest.json").read_text())
+    files = manifest["files"]
+    model, _ = load_checkpoint(args.checkpoint)
+    planner = model.planner
+    with torch.no_grad():
+        vocab_tokens = planner.planning_token(planner.vocabulary)
+    with tempfile.TemporaryDirectory() as tmp:
+        peak = matmul_peak_gflops(args.threads, Path(tmp), args.runs)
+    engines = {"onnxruntime fp32": files.get("planner_optimized", files["planner"])["path"]}
+    if "planner_int8" in files:
+        engines["onnxruntime int8"] = files.get("planner_int8_optimized", files["planner_int8"])["path"]
+    rows = []
+    for b in (1, 8):
+        feeds, scene, navi, ego = planner_feeds(model, b)
+        with FlopCounterMode(display=False) as counter:
+            planner.score_tokens(vocab_tokens.detach(), scene, navi, ego)
+        flops = counter.get_total_flops()
+        with torch.no_grad():
+            eager = median_ms(lambda scene=scene, navi=navi, ego=ego: planner(scene, navi, ego), args.runs)
+        rows.append({"engine": "PyTorch eager", "batch": b, "median_ms": eager, "gflop": flops / 1e9})
+        for name, path in engines.items():
+            sess = session(model_dir / path, args.threads)
+            ms = median_ms(lambda sess=sess, feeds=feeds: sess.run(None, feeds), args.runs)
+            rows.append({"engine": name, "batch": b, "median_ms": ms, "gflop": flops / 1e9})
+    for r in rows:
+        r["gflops"] = r["gflop"] / (r["median_ms"] / 1000)
+        r["of_fp32_peak"] = r["gflops"] / peak
+    print(f"matmul peak (onnxruntime fp32, {args.threads} threads): {peak:.0f} GFLOP/s")  # noqa: T201
+    print(f"{'engine':<18} {'batch':>5} {'median ms':>10} {'GFLOP':>7} {'GFLOP/s':>8} {'of peak':>8}")  # noqa: T201
+    for r in rows:
+        print(
+            f"{r['engine']:<18} {r['batch']:>5} {r['median_ms']:>10.2f} {r['gflop']:>7.2f} {r['gflops']:>8.0f} {r['of_fp32_peak']:>8.1%}"
+        )  # noqa: T201
+    parity = manifest.get("parity", {})
+    for key in ("planner_fp32", "planner_int8"):
+        if key in parity:
+            q = parity[key]
+            print(f"{key}: top-1 agreement {q['top1_agreement']:.1%}, top-10 overlap {q['top10_overlap_mean']:.2f} (min {q['top10_overlap_min']}), "  # noqa: T201
+                  f"max |logit diff| {q['max_abs_logit_diff']:.2e} on {q['samples']} {parity.get('source', '')}")  # fmt: skip
+    if args.json:
+        Path(args.json).write_text(
+            json.dumps(
+                {"peak_gflops": peak, "threads": args.threads, "rows": rows, "parity": parity}, indent=2
+            )
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,131 @@
+"""The SDK against a real vadv2-serve on loopback."""
+
+import asyncio
+import io
+
+import numpy as np
+import pytest
+from vadv2_client import (
+    AsyncPlannerClient,
+    DeadlineExceededError,
+    OverloadedError,
+    PlannerClient,
+    RetryPolicy,
+    ValidationError,
+)
+
+from tests.conftest import LiveServer
+
+
+def scene(info, seed=0):
+    rng = np.random.default_rng(seed)
+    return {
+        g["name"]: rng.normal(size=(g["default_size"], g["d_model"])).astype(np.float32)
+        for g in info["scene_groups"]
+    }
+
+
+EGO = {"speed": 21.0, "accel_x": 0.0, "accel_y": 0.0, "yaw_rate": 0.0, "steering": 0.0}
+
+
+def test_binary_and_json_transport_agree(live_server):
+    with (
+        PlannerClient(live_server.url) as client,
+        PlannerClient(live_server.url, binary=False) as json_client,
+    ):
+        assert client.health() and client.ready()
+        info = client.model_info()
+        s = scene(info, 1)
+        a = client.plan(s, EGO, top_k=4, return_distribution=True, request_id="123")
+        b = json_client.plan(s, EGO, top_k=4, return_distribution=True)
+    assert (
+        a.request_id == "123"
+        and a.trajectories.shape == (4, 6, 2)
+        and a.times.tolist() == [0.5, 1.0, 1.5, 2.0, 2.5, 3.0]
+    )
+    np.testing.assert_array_equal(a.indices, b.indices)
+    np.testing.assert_allclose(a.distribution, b.distribution, rtol=1e-5, atol=1e-7)
+    assert a.confidence.top1 == pytest.approx(float(a.probabilities[0]))
+    assert (a.learned_trajectory() is not None) == a.use_learned
+
+
+def test_masks_candidates_and_threshold(live_server):
+    with PlannerClient(live_server.url) as client:
+        info = client.model_info(vocabulary=True)
+        s = scene(info, 2)
+        s["agent"] = (
+            np.concatenate([s["agent"], np.full((2, s["agent"].shape[1]), 50.0, np.float32)]),
+            np.array([True] * len(s["agent"]) + [False] * 2),
+        )
+        vocab = np.asarray(info["vocabulary"], np.float32)
+        plan = client.plan(s, list(EGO.values()), candidates=vocab[:2] + 0.1, confidence_threshold=0.0)
+        assert plan.use_learned and plan.threshold == 0.0
+        strict = client.plan(s, EGO, confidence_threshold=0.5)
+        assert not strict.use_learned and strict.learned_trajectory() is None
+
+
+def test_images_from_array_and_png_files(live_server, tmp_path):
+    from PIL import Image
+
+    with PlannerClient(live_server.url) as client:
+        info = client.model_info()
+        frames = np.random.default_rng(3).integers(0, 256, info["image_shape"], dtype=np.uint8)
+        a = client.plan_images(frames, EGO)
+        paths = []
+        for i, f in enumerate(frames):
+            paths.append(tmp_path / f"f{i}.png")
+            Image.fromarray(f).save(paths[-1])
+        b = client.plan_images(paths, EGO)
+    np.testing.assert_array_equal(a.indices, b.indices)
+    assert a.timings["encoder_ms"] > 0
+
+
+def test_errors_are_specific_and_4xx_is_not_retried(live_server):
+    with PlannerClient(live_server.url, retry=RetryPolicy(attempts=5)) as client:
+        info = client.model_info()
+        with pytest.raises(ValidationError) as exc:
+            client.plan(scene(info), {"speed": 1.0})
+        assert exc.value.status == 422 and exc.value.field == "ego_state"
+        with pytest.raises(DeadlineExceededError):
+            client.plan(scene(info), EGO, deadline_ms=0.001)
+
+
+def test_async_client_and_retries_on_overload(tiny_model_dir):
+    server = LiveServer(tiny_model_dir, max_queue_size=1, max_batch_size=1, max_queue_delay_ms=0)
+    try:
+
+        async def run():
+            async with AsyncPlannerClient(server.url, retry=RetryPolicy(attempts=1)) as no_retry, \
+                    AsyncPlannerClient(server.url, retry=RetryPolicy(attempts=30, base_delay_s=0.02, max_delay_s=0.2)) as patient:  # fmt: skip
+                info = await no_retry.model_info()
+                heavy = dict(candidates=np.zeros((200, 6, 2), np.float32))
+                s = scene(info)
+                first = await asyncio.gather(
+                    *(no_retry.plan(s, EGO, **heavy) for _ in range(24)), return_exceptions=True
+                )
+                second = await asyncio.gather(
+                    *(patient.plan(s, EGO, **heavy) for _ in range(12)), return_exceptions=True
+                )
+                return first, second
+
+        first, second = asyncio.run(run())
+        assert any(isinstance(r, OverloadedError) and r.retry_after >= 1 for r in first)
+        # With retries honouring Retry-After and backoff, every request eventually lands.
+        assert all(not isinstance(r, Exception) for r in second), [
+            r for r in second if isinstance(r, Exception)
+        ][:2]
+    finally:
+        server.stop()
+
+
+def test_client_installs_without_torch_or_onnxruntime():
+    import importlib.metadata as md
+
+    requires = md.requires("vadv2-client") or []
+    names = {
+        r.split(";")[0].split("[")[0].split(">")[0].split("=")[0].strip().lower()
+        for r in requires
+        if "extra ==" not in r
+    }
+    assert names == {"httpx", "numpy"}
+    assert io  # the module imports nothing heavy
