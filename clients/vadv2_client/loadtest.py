@@ -1,0 +1,265 @@
+"""`vadv2-loadtest`: load a vadv2-serve endpoint and report latency percentiles honestly.
+
+    vadv2-loadtest --mode open --rate 20 --duration 30            # fixed arrival rate
+    vadv2-loadtest --mode closed --concurrency 4 --duration 30    # fixed concurrency
+    vadv2-loadtest --mode open --sweep 5,10,20,40 --out sweep.json --plot sweep.png
+
+Open loop measures each request from its *scheduled* send time, so a slow server cannot hide its
+queueing by slowing the sender (no coordinated omission). Runs are bounded by --duration and
+--max-requests, and target loopback unless --allow-remote. Payloads: the binary (safetensors) or
+JSON encoded scene, or sensor images; with --data, images are real recorded frames from vadv2-data
+shards. Encoded-scene tokens are random with the served shapes: the planner's cost does not depend
+on their values.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import re
+import sys
+import time
+from pathlib import Path
+from urllib.parse import urlparse
+
+import httpx
+import numpy as np
+
+from .client import build_plan_body
+
+PERCENTILES = (50, 90, 95, 99, 99.9)
+SERVER_SERIES = ("vadv2_queue_wait_seconds", "vadv2_inference_duration_seconds")
+
+
+def make_payloads(info: dict, kind: str, data: str | None, count: int = 16, seed: int = 0) -> list:
+    rng = np.random.default_rng(seed)
+    ego = dict(
+        zip(info["ego_state_fields"], [22.0] + [0.0] * (len(info["ego_state_fields"]) - 1), strict=True)
+    )
+    if kind == "images":
+        frames = recorded_frames(data, info["image_shape"], count) if data else \
+            [rng.integers(0, 256, info["image_shape"], dtype=np.uint8) for _ in range(count)]  # fmt: skip
+        return [build_plan_body(images=f, ego_state=ego, binary=True) for f in frames]
+    binary = kind == "binary"
+    payloads = []
+    for _ in range(count):
+        scene = {
+            g["name"]: rng.normal(size=(g["default_size"], g["d_model"])).astype(np.float32)
+            for g in info["scene_groups"]
+        }
+        payloads.append(build_plan_body(scene=scene, ego_state=ego, binary=binary))
+    return payloads
+
+
+def recorded_frames(data: str, shape: list[int], count: int) -> list[np.ndarray]:
+    """Sensor stacks from the first shard of a vadv2-data folder (numpy only, no torch)."""
+    shards = sorted(Path(data).glob("test-*.npz")) or sorted(Path(data).glob("*.npz"))
+    if not shards:
+        raise FileNotFoundError(f"no .npz shards in {data}")
+    with np.load(shards[0], allow_pickle=False) as shard:
+        frames, index = shard["frames"], shard["frame_index"]
+    if list(frames.shape[1:]) != shape[1:]:
+        raise ValueError(f"recorded frames are {list(frames.shape[1:])}, the model wants {shape[1:]}")
+    h = shape[0]
+    picks = index[np.linspace(0, len(index) - 1, count).astype(int)]
+    return [np.ascontiguousarray(frames[i - h + 1 : i + 1]) for i in picks]
+
+
+def scrape(url: str) -> dict[str, float]:
+    """Sums and counts of the server-side histograms (for a before/after difference)."""
+    text = httpx.get(url + "/metrics", timeout=5).text
+    out: dict[str, float] = {}
+    for name in SERVER_SERIES:
+        for m in re.finditer(rf"^{name}_(sum|count)(\{{[^}}]*\}})? ([0-9.e+-]+)$", text, re.M):
+            key = f"{name}{m.group(2) or ''}_{m.group(1)}"
+            out[key] = out.get(key, 0.0) + float(m.group(3))
+    return out
+
+
+def server_breakdown(before: dict, after: dict) -> dict[str, float]:
+    """Mean ms per observation of each server series over the run: queue_wait_mean_ms (per
+    request), inference_<stage>_mean_ms (per batch)."""
+    out = {}
+    for key in after:
+        if key.endswith("_sum"):
+            base = key[: -len("_sum")]
+            n = after.get(base + "_count", 0) - before.get(base + "_count", 0)
+            if n > 0:
+                name = (
+                    re.sub(r'\{stage="(\w+)"\}', r"_\1", base)
+                    .replace("vadv2_", "")
+                    .replace("_duration", "")
+                    .replace("_seconds", "")
+                )
+                out[name + "_mean_ms"] = (after[key] - before.get(key, 0)) / n * 1000
+    return out
+
+
+async def _one(
+    http: httpx.AsyncClient, url: str, payload, start: float, results: list, timeout: float
+) -> None:
+    try:
+        r = await http.post(url + "/plan", content=payload.content, headers=payload.headers, timeout=timeout)
+        kind = (
+            "ok"
+            if r.status_code == 200
+            else str(r.status_code)
+            if r.status_code in (429, 503, 504)
+            else f"{r.status_code // 100}xx"
+        )
+    except httpx.TimeoutException:
+        kind = "timeout"
+    except httpx.TransportError:
+        kind = "connection"
+    results.append((time.perf_counter() - start, kind))
+
+
+async def run_open(
+    url: str, payloads: list, rate: float, duration: float, max_requests: int, timeout: float
+) -> tuple[list, float]:
+    results: list = []
+    n = min(int(rate * duration), max_requests)
+    async with httpx.AsyncClient(limits=httpx.Limits(max_connections=1000)) as http:
+        t0 = time.perf_counter()
+        tasks = []
+        for i in range(n):
+            scheduled = t0 + i / rate
+            delay = scheduled - time.perf_counter()
+            if delay > 0:
+                await asyncio.sleep(delay)
+            tasks.append(
+                asyncio.create_task(_one(http, url, payloads[i % len(payloads)], scheduled, results, timeout))
+            )
+        await asyncio.gather(*tasks)
+        return results, time.perf_counter() - t0
+
+
+async def run_closed(
+    url: str, payloads: list, concurrency: int, duration: float, max_requests: int, timeout: float
+) -> tuple[list, float]:
+    results: list = []
+    counter = iter(range(max_requests))
+    async with httpx.AsyncClient(limits=httpx.Limits(max_connections=concurrency)) as http:
+        t0 = time.perf_counter()
+
+        async def worker() -> None:
+            for i in counter:
+                if time.perf_counter() - t0 > duration:
+                    return
+                await _one(http, url, payloads[i % len(payloads)], time.perf_counter(), results, timeout)
+
+        await asyncio.gather(*(worker() for _ in range(concurrency)))
+        return results, time.perf_counter() - t0
+
+
+def summarize(results: list, wall: float, offered: float | None) -> dict:
+    lat = np.array([t for t, k in results if k == "ok"]) * 1000
+    errors: dict[str, int] = {}
+    for _, k in results:
+        if k != "ok":
+            errors[k] = errors.get(k, 0) + 1
+    out = {"requests": len(results), "ok": int(len(lat)), "errors": errors, "wall_s": wall,
+           "throughput_rps": len(lat) / wall if wall > 0 else 0.0, "offered_rps": offered}  # fmt: skip
+    if len(lat):
+        out.update({f"p{p:g}_ms": float(np.percentile(lat, p)) for p in PERCENTILES})
+        out["max_ms"] = float(lat.max())
+    return out
+
+
+def run_point(args, payloads: list, level: float) -> dict:
+    before = scrape(args.url)
+    if args.mode == "open":
+        results, wall = asyncio.run(
+            run_open(args.url, payloads, level, args.duration, args.max_requests, args.timeout)
+        )
+    else:
+        results, wall = asyncio.run(
+            run_closed(args.url, payloads, int(level), args.duration, args.max_requests, args.timeout)
+        )
+    report = summarize(results, wall, level if args.mode == "open" else None)
+    report.update(level=level, server=server_breakdown(before, scrape(args.url)))
+    return report
+
+
+def plot(points: list[dict], mode: str, path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=110)
+    x = [p["level"] for p in points]
+    for q in ("p50", "p90", "p99", "p99.9"):
+        ax.plot(x, [p.get(f"{q}_ms", np.nan) for p in points], "-o", label=q)
+    ax.set(xlabel="offered load (req/s)" if mode == "open" else "concurrency", ylabel="latency (ms)", yscale="log",
+           title="vadv2-serve latency vs load")  # fmt: skip
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="vadv2-loadtest", description=__doc__.split("\n\n")[0])
+    p.add_argument("--url", default="http://127.0.0.1:8000", help="service base URL (default loopback :8000)")
+    p.add_argument(
+        "--mode", choices=["open", "closed"], default="open", help="fixed arrival rate or fixed concurrency"
+    )
+    p.add_argument("--rate", type=float, default=10.0, help="open loop: requests per second (default 10)")
+    p.add_argument("--concurrency", type=int, default=4, help="closed loop: requests in flight (default 4)")
+    p.add_argument("--sweep", help="comma-separated rates (open) or concurrencies (closed) to run in turn")
+    p.add_argument("--duration", type=float, default=20.0, help="seconds per load level (default 20)")
+    p.add_argument("--max-requests", type=int, default=100_000, help="request cap per load level")
+    p.add_argument(
+        "--payload",
+        choices=["binary", "json", "images"],
+        default="binary",
+        help="request kind (default binary)",
+    )
+    p.add_argument("--data", help="vadv2-data folder: image payloads from its recorded frames")
+    p.add_argument("--timeout", type=float, default=10.0, help="per-request client timeout, seconds")
+    p.add_argument("--out", help="write the JSON report here")
+    p.add_argument("--plot", help="write a latency-vs-load PNG here (needs matplotlib)")
+    p.add_argument("--allow-remote", action="store_true", help="allow a non-loopback target")
+    args = p.parse_args(argv)
+    host = urlparse(args.url).hostname or ""
+    if not args.allow_remote and host not in ("127.0.0.1", "localhost", "::1"):
+        print(
+            f"vadv2-loadtest: error: {host} is not loopback; pass --allow-remote to load it", file=sys.stderr
+        )
+        return 2
+    try:
+        info = httpx.get(args.url + "/model", timeout=5).json()
+        payloads = make_payloads(info, args.payload, args.data)
+    except (httpx.HTTPError, OSError, ValueError, KeyError) as exc:
+        print(f"vadv2-loadtest: error: {exc}", file=sys.stderr)
+        return 2
+    levels = (
+        [float(v) for v in args.sweep.split(",")]
+        if args.sweep
+        else [args.rate if args.mode == "open" else args.concurrency]
+    )
+    points = []
+    for level in levels:
+        point = run_point(args, payloads, level)
+        points.append(point)
+        pct = " ".join(f"p{q:g}={point.get(f'p{q:g}_ms', float('nan')):.1f}" for q in PERCENTILES)
+        print(f"{args.mode} {level:g}: {point['throughput_rps']:.1f} req/s ok, {pct} max={point.get('max_ms', float('nan')):.1f} ms, "
+              f"errors {point['errors']}, server {json.dumps({k: round(v, 2) for k, v in point['server'].items()})}")  # fmt: skip
+    report = {
+        "url": args.url,
+        "mode": args.mode,
+        "payload": args.payload,
+        "duration_s": args.duration,
+        "points": points,
+    }
+    if args.out:
+        Path(args.out).write_text(json.dumps(report, indent=2))
+    if args.plot:
+        plot(points, args.mode, args.plot)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
