@@ -1,0 +1,196 @@
+"""Serving benchmark: the default model served three ways and loaded identically.
+
+    python clients/benchmarks/serving.py --model-dir service/model_repository/vadv2/1 \
+        --checkpoint models/default/vadv2.pt --out serving.json
+
+(1) vadv2-serve (binary encoded-scene body), (2) a plain FastAPI endpoint running the PyTorch
+checkpoint eagerly per request (the naive baseline a user would write), (3) the bare onnxruntime
+planner session called in-process on the same inputs (the limit). Saturation throughput comes from
+a closed loop; p50 / p99 from open loops at 50 % and 80 % of (1)'s saturation rate. Ratios are to
+(3). Needs the train/export extras (torch) for (2); a benchmark, not a test.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+from vadv2_client.loadtest import make_payloads, run_closed, run_open, summarize
+
+NAIVE_APP = textwrap.dedent("""
+    import os, torch, numpy as np
+    from fastapi import FastAPI, Request
+    from vadv2.models.checkpoint import load_checkpoint
+    from vadv2.models.scene_tokens import SceneTokens
+    torch.set_num_threads(int(os.environ["THREADS"]))
+    model, _ = load_checkpoint(os.environ["CHECKPOINT"])
+    app = FastAPI()
+
+    @app.get("/model")
+    def info():
+        c = model.config
+        return {"scene_groups": [{"name": g.name, "default_size": g.size, "d_model": c.d_model} for g in c.active_groups],
+                "ego_state_fields": list(c.ego_state_fields), "image_shape": [c.image_history, c.image_height, c.image_width]}
+
+    @app.get("/metrics")
+    def metrics():
+        return ""
+
+    @app.post("/plan")
+    async def plan(request: Request):
+        import json, base64
+        body = json.loads(await request.body())
+        dec = lambda t: torch.from_numpy(np.frombuffer(base64.b64decode(t["b64"]), "<f4").reshape(t["shape"]).copy())
+        tokens = {g: dec(v["tokens"])[None] for g, v in body["scene"].items()}
+        scene = SceneTokens(tokens, {g: torch.ones(t.shape[:2], dtype=torch.bool) for g, t in tokens.items()})
+        navi = torch.zeros(1, len(model.config.navi_classes)); navi[0, 0] = 1
+        ego = torch.tensor([list(body["ego_state"].values())], dtype=torch.float32)
+        with torch.no_grad():
+            probs = model.planner(scene, navi, ego).logits.softmax(-1)[0]
+        p, i = probs.topk(body.get("top_k", 5))
+        return {"indices": i.tolist(), "probabilities": p.tolist(), "trajectories": model.vocabulary[i].tolist()}
+""")
+
+
+def wait_ready(url: str, proc: subprocess.Popen, path: str) -> None:
+    end = time.monotonic() + 120
+    while time.monotonic() < end:
+        if proc.poll() is not None:
+            raise RuntimeError(proc.stdout.read())
+        try:
+            if httpx.get(url + path, timeout=1).status_code == 200:
+                return
+        except httpx.HTTPError:
+            time.sleep(0.2)
+    raise RuntimeError(f"{url} never became ready")
+
+
+def load_server(
+    url: str, payloads: list, duration: float, rates: list[float] | None, concurrency: int
+) -> dict:
+    sat = summarize(*asyncio.run(run_closed(url, payloads, concurrency, duration, 10**6, 30.0)), None)
+    out = {"saturation_rps": sat["throughput_rps"], "saturation": sat}
+    for r in rates or [0.5 * sat["throughput_rps"], 0.8 * sat["throughput_rps"]]:
+        out[f"open_{r:.1f}"] = summarize(*asyncio.run(run_open(url, payloads, r, duration, 10**6, 30.0)), r)
+    return out
+
+
+def bare(model_dir: Path, threads: int, duration: float, rates: list[float]) -> dict:
+    """The planner session in-process, one request at a time, on the service's inputs."""
+    import onnxruntime as ort
+
+    manifest = json.loads((model_dir / "manifest.json").read_text())
+    files = manifest["files"]
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = threads
+    sess = ort.InferenceSession(str(model_dir / files.get("planner_optimized", files["planner"])["path"]), opts,
+                                providers=["CPUExecutionProvider"])  # fmt: skip
+    rng = np.random.default_rng(0)
+    feeds = {"navi": np.eye(len(manifest["navi_classes"]), dtype=np.float32)[:1],
+             "ego_state": np.array([[22.0] + [0.0] * (len(manifest["ego_state_fields"]) - 1)], np.float32),
+             "candidates": np.zeros((1, 0, manifest["config"]["num_waypoints"], 2), np.float32)}  # fmt: skip
+    for g in manifest["scene_groups"]:
+        feeds[f"{g['name']}_tokens"] = rng.normal(size=(1, g["size"], manifest["config"]["d_model"])).astype(
+            np.float32
+        )
+        feeds[f"{g['name']}_mask"] = np.ones((1, g["size"]), bool)
+    for _ in range(5):
+        sess.run(None, feeds)
+    times, t0 = [], time.perf_counter()
+    while time.perf_counter() - t0 < duration:
+        t = time.perf_counter()
+        sess.run(None, feeds)
+        times.append(time.perf_counter() - t)
+    out = {"saturation_rps": len(times) / (time.perf_counter() - t0)}
+    for rate in rates:  # open loop, one server thread: latency from each scheduled arrival
+        n, start, lat = int(rate * duration), time.perf_counter(), []
+        for i in range(n):
+            scheduled = start + i / rate
+            now = time.perf_counter()
+            if now < scheduled:
+                time.sleep(scheduled - now)
+            sess.run(None, feeds)
+            lat.append(time.perf_counter() - scheduled)
+        arr = np.array(lat) * 1000
+        out[f"open_{rate:.1f}"] = {
+            "p50_ms": float(np.percentile(arr, 50)),
+            "p99_ms": float(np.percentile(arr, 99)),
+            "requests": n,
+        }
+    return out
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--model-dir", required=True)
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--duration", type=float, default=15.0)
+    p.add_argument("--concurrency", type=int, default=8)
+    p.add_argument("--out", default="serving.json")
+    args = p.parse_args()
+    env = {**os.environ, "OMP_NUM_THREADS": str(args.threads)}
+    results = {}
+    port = 8123
+    ours = subprocess.Popen([sys.executable, "-m", "vadv2.service.cli", "--model-dir", args.model_dir, "--port", str(port),
+                             "--threads", str(args.threads), "--log-level", "warning", "--max-queue-size", "1000"],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)  # fmt: skip
+    url = f"http://127.0.0.1:{port}"
+    try:
+        wait_ready(url, ours, "/readyz")
+        info = httpx.get(url + "/model").json()
+        results["vadv2-serve"] = load_server(
+            url, make_payloads(info, "binary", None), args.duration, None, args.concurrency
+        )
+    finally:
+        ours.terminate()
+        ours.wait()
+    sat = results["vadv2-serve"]["saturation_rps"]
+    rates = [0.5 * sat, 0.8 * sat]
+    app_file = Path(args.out).resolve().parent / "vadv2_naive_torch_app.py"
+    app_file.write_text(NAIVE_APP)
+    naive = subprocess.Popen([sys.executable, "-m", "uvicorn", "--app-dir", str(app_file.parent), f"{app_file.stem}:app",
+                              "--port", str(port + 1), "--log-level", "warning"],
+                             env={**env, "THREADS": str(args.threads), "CHECKPOINT": args.checkpoint},
+                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)  # fmt: skip
+    nurl = f"http://127.0.0.1:{port + 1}"
+    try:
+        wait_ready(nurl, naive, "/model")
+        results["naive FastAPI + PyTorch eager"] = load_server(nurl, make_payloads(info, "json", None), args.duration, rates,
+                                                               args.concurrency)  # fmt: skip
+    finally:
+        naive.terminate()
+        naive.wait()
+        app_file.unlink(missing_ok=True)
+    results["bare onnxruntime in-process"] = bare(Path(args.model_dir), args.threads, args.duration, rates)
+    limit = results["bare onnxruntime in-process"]
+    print(
+        f"{'server':<32} {'sat. req/s':>10} {'x bare':>7}   "
+        + "   ".join(f"p50/p99 @{r:.1f} rps (x bare)" for r in rates)
+    )
+    for name, r in results.items():
+        cells = []
+        for rate in rates:
+            cell = r.get(f"open_{rate:.1f}", {})
+            b = limit[f"open_{rate:.1f}"]
+            cells.append(f"{cell.get('p50_ms', float('nan')):7.1f}/{cell.get('p99_ms', float('nan')):7.1f} ms "
+                         f"({cell.get('p50_ms', float('nan')) / b['p50_ms']:.2f}/{cell.get('p99_ms', float('nan')) / b['p99_ms']:.2f})")  # fmt: skip
+        print(
+            f"{name:<32} {r['saturation_rps']:>10.1f} {r['saturation_rps'] / limit['saturation_rps']:>7.2f}   "
+            + "   ".join(cells)
+        )
+    Path(args.out).write_text(json.dumps({"rates": rates, "results": results}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
