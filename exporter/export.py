@@ -38,6 +38,7 @@ from .parity import ParityError, encoder_parity, parity_inputs, planner_parity
 log = logging.getLogger("vadv2.export")
 
 OPSET = 17
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "models" / "default" / "vadv2.pt"
 MANIFEST_SCHEMA = 1
 
 
@@ -221,7 +222,8 @@ def main(argv: list[str] | None = None) -> int:
         prog="vadv2-export",
         description="Export a VADv2 checkpoint to an ONNX model directory for vadv2-serve.",
     )
-    parser.add_argument("checkpoint", help="checkpoint written by vadv2-train (.pt)")
+    parser.add_argument("checkpoint", nargs="?", default=str(DEFAULT_CHECKPOINT),
+                        help=f"checkpoint written by vadv2-train (default: the shipped {DEFAULT_CHECKPOINT.name})")  # fmt: skip
     parser.add_argument(
         "--out",
         default="model_repository",

@@ -72,7 +72,25 @@ def evaluate(model: VADv2, split: DemoSplit) -> tuple[dict, dict[str, np.ndarray
         target = best_match(split.arrays["trajectory"], model.vocabulary.numpy())
         report["calibration"] = calibration(pred["probabilities"][:, 0], pred["indices"][:, 0] == target)
         report["oracle"] = l2_at(model.vocabulary.numpy()[target], split.arrays["trajectory"], config.dt)
+        report["threshold_study"] = threshold_study(
+            pred["probabilities"][:, 0], top1, split.arrays["trajectory"]
+        )
     return report, pred
+
+
+def threshold_study(confidence: np.ndarray, top1: np.ndarray, gt: np.ndarray) -> list[dict]:
+    """Open-loop view of confidence switching: for thresholds at confidence quantiles, the share of
+    samples that would fall back and the 3 s error of the plans kept vs those handed over. (The
+    closed-loop study decides the service default; this shows whether the signal separates.)"""
+    err = np.linalg.norm(top1[:, -1] - gt[:, -1], axis=-1)  # (S,) endpoint error, m
+    rows = []
+    for q in (0.0, 0.05, 0.1, 0.2, 0.3, 0.5):
+        thr = float(np.quantile(confidence, q)) if q > 0 else 0.0
+        low = confidence < thr
+        rows.append({"threshold": thr, "fallback_rate": float(low.mean()),
+                     "kept_endpoint_error_m": float(err[~low].mean()) if (~low).any() else None,
+                     "fallback_endpoint_error_m": float(err[low].mean()) if low.any() else None})  # fmt: skip
+    return rows
 
 
 def draw_scene(

@@ -100,6 +100,44 @@ class State:
         self.metrics.rejections.labels("deadline").inc()
 
 
+class Instrument:
+    """Pure ASGI middleware (cheaper per request than Starlette's BaseHTTPMiddleware): refuses
+    bodies over the size limit up front and records request duration by route template and status
+    class, leaving the metrics and health routes out."""
+
+    def __init__(self, app, state: State):
+        self.app, self.state = app, state
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        start = time.perf_counter()
+        limit = self.state.settings.max_body_bytes
+        length = dict(scope["headers"]).get(b"content-length", b"")
+        if length.isdigit() and int(length) > limit:
+            response = error_response(
+                413, "payload_too_large", f"body of {int(length)} bytes exceeds the limit of {limit}"
+            )
+            return await response(scope, receive, send)
+        status = 500
+
+        async def send_status(message):
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = message["status"]
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_status)
+        finally:
+            if scope["path"] not in UNINSTRUMENTED:
+                route = scope.get("route")
+                path = route.path if route is not None else "unmatched"
+                self.state.metrics.request_duration.labels(path, f"{status // 100}xx").observe(
+                    time.perf_counter() - start
+                )
+
+
 def get_state(request: Request) -> State:
     return request.app.state.vadv2
 
@@ -133,25 +171,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                   description="VADv2 probabilistic planning over onnxruntime. Frames: ego, x forward, y left, metres, seconds.")  # fmt: skip
     app.state.vadv2 = state
 
-    @app.middleware("http")
-    async def instrument(request: Request, call_next):
-        start = time.perf_counter()
-        length = request.headers.get("content-length")
-        if length is not None and length.isdigit() and int(length) > settings.max_body_bytes:
-            response = error_response(
-                413,
-                "payload_too_large",
-                f"body of {length} bytes exceeds the limit of {settings.max_body_bytes}",
-            )
-        else:
-            response = await call_next(request)
-        route = request.scope.get("route")
-        path = route.path if route is not None else "unmatched"
-        if request.url.path not in UNINSTRUMENTED:
-            state.metrics.request_duration.labels(path, f"{response.status_code // 100}xx").observe(
-                time.perf_counter() - start
-            )
-        return response
+    app.add_middleware(Instrument, state=state)
 
     @app.exception_handler(ServiceError)
     async def _service_error(request: Request, exc: ServiceError):
@@ -223,7 +243,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                                 "description": "safetensors: tensors named as the JSON fields (or <group>_tokens/_mask); "
                                                "other fields as JSON strings in __metadata__"}},
                   "required": True}})  # fmt: skip
-    async def plan(request: Request, st: StateDep) -> PlanResponse:
+    async def plan(request: Request, st: StateDep) -> Response:
         """Plan from an encoded scene or from sensor images."""
         arrival = time.monotonic()
         if not st.ready:
@@ -254,7 +274,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         st.metrics.decisions.labels(response.decision.planner).inc()
         log.info("plan %s: %s p=%.4f total %.1f ms (batch %d)", job.request_id, response.decision.planner, response.confidence.top1,
                  response.timings.total_ms, response.timings.batch_size)  # fmt: skip
-        return response
+        # Serialised here, once: returning the model would make FastAPI validate it again.
+        return Response(response.model_dump_json(exclude_none=True), media_type="application/json")
 
     @app.get("/healthz", response_model=Health)
     async def healthz() -> Health:

@@ -308,3 +308,12 @@ def test_tritonclient_works_unchanged(live_server, info):
     np.testing.assert_allclose(
         probs, np.exp(logits) / np.exp(logits).sum(-1, keepdims=True), rtol=1e-4, atol=1e-6
     )
+
+
+def test_body_over_the_limit_is_refused_with_413(live_server):
+    r = httpx.post(
+        live_server.url + "/plan",
+        content=b"x" * (16 * 1024 * 1024 + 1),
+        headers={"content-type": "application/json"},
+    )
+    assert r.status_code == 413 and r.json()["error"]["type"] == "payload_too_large"
