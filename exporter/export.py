@@ -71,9 +71,24 @@ def export_graph(
             dynamic_axes={**_dynamic_axes(inputs), **out_axes},
             opset_version=OPSET, do_constant_folding=True, dynamo=False,
         )  # fmt: skip
+    fold_constants(path)
     import onnx
 
     onnx.checker.check_model(onnx.load(str(path)), full_check=True)
+
+
+def fold_constants(path: Path) -> None:
+    """Fold everything computed from constants alone (the exporter leaves e.g. the first stage's
+    query projection of the vocabulary as a Gemm on two initializers) with onnxruntime's basic
+    level: standard-ONNX rewrites only, so the file stays portable."""
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_BASIC
+    tmp = path.with_suffix(".folded.onnx")
+    opts.optimized_model_filepath = str(tmp)
+    ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    tmp.replace(path)
 
 
 def next_version(root: Path) -> str:

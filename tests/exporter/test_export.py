@@ -68,10 +68,19 @@ def test_planner_graph_encodes_no_vocabulary_at_run_time(exported):
     # Sinusoids exist only for the run-time candidates: every one depends on that input alone.
     for node in trig:
         assert _ancestors(graph, None, node.input, inputs) == {"candidates"}, node.name
-    # The vocabulary's embeddings are a constant of the graph.
+    # The vocabulary's embeddings are a constant of the graph, and nothing is computed from
+    # constants alone (the first stage's query projection of the vocabulary is folded too).
     n, d = 64, 32
     shapes = [tuple(init.dims) for init in graph.initializer]
     assert (n, d) in shapes
+    constants = {init.name for init in graph.initializer} | {
+        o for node in graph.node if node.op_type == "Constant" for o in node.output
+    }
+    for node in graph.node:
+        if node.op_type in ("MatMul", "Gemm", "Add", "Mul", "Relu"):
+            assert not all(i in constants for i in node.input if i), (
+                f"{node.op_type} {node.name} computes from constants only"
+            )
 
 
 def test_dynamic_batch_and_token_counts(exported, tiny):
