@@ -13,6 +13,7 @@ from typing import Annotated
 import numpy as np
 from fastapi import Depends, FastAPI, Query, Request
 from fastapi.exceptions import RequestValidationError
+from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from pydantic import ValidationError
@@ -21,7 +22,16 @@ from .batcher import Batcher, DeadlineExceeded, Overloaded, Pending
 from .engine import Engine
 from .metrics import Metrics
 from .pipeline import InputError, decode, encode
-from .protocol import ErrorBody, ErrorEnvelope, GroupSpec, Health, ModelSummary, PlanRequest, PlanResponse
+from .protocol import (
+    ErrorBody,
+    ErrorEnvelope,
+    GroupSpec,
+    Health,
+    ModelSummary,
+    PlanRequest,
+    PlanResponse,
+    V2InferRequest,
+)
 from .settings import Settings
 from .tensors import TensorError, read_safetensors
 from .v2 import build_router
@@ -136,6 +146,26 @@ class Instrument:
                 self.state.metrics.request_duration.labels(path, f"{status // 100}xx").observe(
                     time.perf_counter() - start
                 )
+
+
+def _document_bodies(app: FastAPI, models: list) -> None:
+    """/plan and /v2 infer read their bodies by hand (JSON or binary), so FastAPI does not see
+    their request models; put them in the OpenAPI components their requestBody entries point at."""
+
+    def openapi() -> dict:
+        if app.openapi_schema is None:
+            schema = get_openapi(
+                title=app.title, version=app.version, description=app.description, routes=app.routes
+            )
+            components = schema.setdefault("components", {}).setdefault("schemas", {})
+            for model in models:
+                js = model.model_json_schema(ref_template="#/components/schemas/{model}")
+                components.update(js.pop("$defs", {}))
+                components[model.__name__] = js
+            app.openapi_schema = schema
+        return app.openapi_schema
+
+    app.openapi = openapi
 
 
 def get_state(request: Request) -> State:
@@ -309,6 +339,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         )  # fmt: skip
 
     app.include_router(build_router(get_state, ServiceError))
+    _document_bodies(app, [PlanRequest, V2InferRequest])
 
     @app.get("/metrics", include_in_schema=False)
     async def metrics(st: StateDep):

@@ -81,7 +81,10 @@ def build_router(get_state, service_error) -> APIRouter:
             raise service_error(503, "not_ready", "model is loading or shutting down", retry_after=1)
         return Health(status="ready")
 
-    @router.post("/models/{name}/infer", response_model=V2InferResponse)
+    @router.post("/models/{name}/infer", response_model=V2InferResponse, openapi_extra={"requestBody": {"required": True, "content": {
+        "application/json": {"schema": {"$ref": "#/components/schemas/V2InferRequest"}},
+        "application/octet-stream": {"schema": {"type": "string", "format": "binary"},
+                                     "description": "binary tensor extension: JSON header (Inference-Header-Content-Length bytes) + raw tensors"}}}})  # fmt: skip
     async def infer(name: str, request: Request):
         arrival = time.monotonic()
         st = get_state(request)

@@ -85,7 +85,7 @@ def test_short_training_run_reduces_loss(tiny):
         opt.zero_grad()
         parts["total"].backward()
         opt.step()
-        losses.append({k: float(v) for k, v in parts.items()})
+        losses.append({k: float(v.detach()) for k, v in parts.items()})
     first, last = losses[0], losses[-1]
     assert last["total"] < 0.7 * first["total"]
     assert last["distribution"] < 0.5 * first["distribution"]

@@ -3,6 +3,7 @@
 import base64
 import io
 import json
+import re
 from concurrent.futures import ThreadPoolExecutor
 
 import httpx
@@ -214,6 +215,9 @@ def test_openapi_documents_plan_and_errors(live_server):
     plan = spec["paths"]["/plan"]["post"]
     assert {"422", "429", "504"} <= set(plan["responses"])
     assert "application/x-safetensors" in plan["requestBody"]["content"]
+    # Every reference resolves.
+    refs = set(re.findall(r'"#/components/schemas/([^"]+)"', json.dumps(spec)))
+    assert {"PlanRequest", "SceneGroupInput", "V2InferRequest"} <= refs <= set(spec["components"]["schemas"])
 
 
 def test_overload_gets_429_with_retry_after_and_deadlines_504(tiny_model_dir):
