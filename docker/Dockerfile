@@ -1,0 +1,38 @@
+# syntax=docker/dockerfile:1
+# vadv2-serve images. Build from the repository root:
+#   docker build -f docker/Dockerfile --target runtime -t vadv2-serve .
+#   docker build -f docker/Dockerfile --target trainer -t vadv2-train .
+
+# ---- runtime: the service, no torch -------------------------------------------------------
+FROM python:3.11-slim AS runtime
+ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 \
+    VADV2_HOST=0.0.0.0 VADV2_PORT=8000
+WORKDIR /app
+COPY pyproject.toml README.md ./
+COPY models ./models
+COPY exporter ./exporter
+COPY service ./service
+# The root distribution's runtime dependencies only (fastapi, uvicorn, pydantic, onnxruntime,
+# numpy, prometheus-client, pillow); the shipped default model comes in as package data.
+RUN pip install . && useradd --system --uid 10001 --home /app vadv2
+USER vadv2
+# Mount another model directory here and set VADV2_MODEL_DIR=/models/<name>/<version>.
+VOLUME ["/models"]
+EXPOSE 8000
+HEALTHCHECK --interval=10s --timeout=3s --start-period=20s --retries=3 \
+    CMD python -c "import os, urllib.request; urllib.request.urlopen(f'http://127.0.0.1:{os.environ.get(\"VADV2_PORT\", \"8000\")}/readyz', timeout=2)"
+ENTRYPOINT ["vadv2-serve"]
+
+# ---- trainer: data generation, training and export, with torch (CPU wheel) ----------------
+FROM python:3.11-slim AS trainer
+ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 SDL_VIDEODRIVER=offscreen
+WORKDIR /app
+COPY pyproject.toml README.md ./
+COPY models ./models
+COPY exporter ./exporter
+COPY service ./service
+RUN pip install --extra-index-url https://download.pytorch.org/whl/cpu ".[train,export]" \
+    && useradd --system --uid 10001 --home /app vadv2
+USER vadv2
+VOLUME ["/data", "/runs"]
+ENTRYPOINT ["vadv2-train"]

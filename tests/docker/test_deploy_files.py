@@ -1,0 +1,79 @@
+"""No Docker engine runs here, so check what can be checked honestly: the Dockerfile's paths,
+entry point and install line, and that the compose, Prometheus, Grafana and Kubernetes files
+parse and point at the service's real routes and metrics."""
+
+import json
+import re
+from pathlib import Path
+
+import tomllib
+import yaml
+
+from vadv2.service.metrics import Metrics
+
+ROOT = Path(__file__).resolve().parents[2]
+DOCKER = ROOT / "docker"
+
+
+def stages(text: str) -> dict[str, str]:
+    parts = re.split(r"^FROM .* AS (\w+)$", text, flags=re.M)
+    return dict(zip(parts[1::2], parts[2::2], strict=True))
+
+
+def test_dockerfile_copies_existing_paths_and_runs_the_console_script():
+    text = (DOCKER / "Dockerfile").read_text()
+    for src in re.findall(r"^COPY (\S+(?: \S+)*) \S+$", text, flags=re.M):
+        for path in src.split():
+            assert (ROOT / path).exists(), path
+    scripts = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
+    runtime = stages(text)["runtime"]
+    entry = json.loads(re.search(r"^ENTRYPOINT (.+)$", runtime, flags=re.M).group(1))
+    assert entry == ["vadv2-serve"] and "vadv2-serve" in scripts
+    assert (
+        re.search(r"^USER vadv2$", runtime, flags=re.M) and "HEALTHCHECK" in runtime and "/readyz" in runtime
+    )
+    assert "EXPOSE 8000" in runtime
+
+
+def test_runtime_image_installs_the_runtime_dependencies_without_torch():
+    runtime = stages((DOCKER / "Dockerfile").read_text())["runtime"]
+    install = re.search(r"^RUN pip install (\S+)", runtime, flags=re.M).group(1)
+    assert install == "."  # the root distribution without extras: exactly [project].dependencies
+    deps = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
+    assert not any(d.startswith("torch") for d in deps)
+    assert not any("torch" in line for line in runtime.splitlines() if not line.lstrip().startswith("#"))
+    trainer = stages((DOCKER / "Dockerfile").read_text())["trainer"]
+    assert ".[train,export]" in trainer
+
+
+def test_compose_prometheus_and_grafana_point_at_the_service():
+    compose = yaml.safe_load((DOCKER / "compose.yaml").read_text())
+    assert {"vadv2", "prometheus", "grafana"} <= set(compose["services"])
+    assert compose["services"]["vadv2"]["build"]["dockerfile"] == "docker/Dockerfile"
+    prom = yaml.safe_load((DOCKER / "prometheus.yml").read_text())
+    job = prom["scrape_configs"][0]
+    assert job["metrics_path"] == "/metrics" and job["static_configs"][0]["targets"] == ["vadv2:8000"]
+    for f in (DOCKER / "grafana" / "provisioning").rglob("*.yml"):
+        assert yaml.safe_load(f.read_text())["apiVersion"] == 1
+
+
+def test_dashboard_queries_use_metrics_the_service_exports():
+    dashboard = json.loads((DOCKER / "grafana" / "dashboards" / "vadv2.json").read_text())
+    exported = {m.name for m in Metrics().registry.collect()}
+    used = set()
+    for panel in dashboard["panels"]:
+        for target in panel["targets"]:
+            used |= set(re.findall(r"vadv2_[a-z_]+", target["expr"]))
+    base = {re.sub(r"_(bucket|sum|count|total)$", "", u) for u in used}
+    assert base <= exported, base - exported
+    titles = " ".join(p["title"] for p in dashboard["panels"]).lower()
+    for needed in ("request rate", "p99", "queue wait", "batch size", "rejections", "fallback"):
+        assert needed in titles
+
+
+def test_kubernetes_manifest_probes_our_endpoints():
+    docs = list(yaml.safe_load_all((DOCKER / "k8s" / "deployment.yaml").read_text()))
+    assert [d["kind"] for d in docs] == ["Deployment", "Service", "HorizontalPodAutoscaler"]
+    container = docs[0]["spec"]["template"]["spec"]["containers"][0]
+    assert container["readinessProbe"]["httpGet"]["path"] == "/readyz"
+    assert container["livenessProbe"]["httpGet"]["path"] == "/healthz"
