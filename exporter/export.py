@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from vadv2.models.checkpoint import CheckpointError, load_checkpoint
+from vadv2.service.engine import sha256_file as sha256
 
 from .graphs import (
     EncoderGraph,
@@ -40,14 +41,6 @@ log = logging.getLogger("vadv2.export")
 OPSET = 17
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "models" / "default" / "vadv2.pt"
 MANIFEST_SCHEMA = 1
-
-
-def sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def _dynamic_axes(specs: list[dict]) -> dict[str, dict[int, str]]:

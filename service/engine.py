@@ -22,7 +22,8 @@ class ModelDirError(ValueError):
     """The model directory is missing files, has wrong checksums, or is not a vadv2 export."""
 
 
-def _sha256(path: Path) -> str:
+def sha256_file(path: Path) -> str:
+    """The checksum the manifest records for every file (the exporter writes it, we check it)."""
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for chunk in iter(lambda: f.read(1 << 20), b""):
@@ -56,7 +57,7 @@ def load_manifest(model_dir: Path) -> ModelInfo:
         file = model_dir / entry["path"]
         if not file.is_file():
             raise ModelDirError(f"{model_dir}: {key} file {entry['path']} is missing")
-        if _sha256(file) != entry["sha256"]:
+        if sha256_file(file) != entry["sha256"]:
             raise ModelDirError(
                 f"{model_dir}: {entry['path']} does not match its manifest checksum (corrupt or replaced)"
             )

@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from vadv2.exporter.export import main as export_main
-from vadv2.exporter.export import sha256
 from vadv2.models.checkpoint import load_checkpoint
+from vadv2.service.engine import sha256_file as sha256
 
 
 @pytest.fixture(scope="module")
