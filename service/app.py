@@ -7,6 +7,7 @@ import asyncio
 import json
 import logging
 import time
+import uuid
 from contextlib import asynccontextmanager
 from typing import Annotated
 
@@ -223,8 +224,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @app.exception_handler(Exception)
     async def _internal_error(request: Request, exc: Exception):
-        request_id = request.headers.get("x-request-id")
-        log.exception("internal error (request %s)", request_id)
+        # The id joins the client's error to the traceback in our log.
+        request_id = request.headers.get("x-request-id") or uuid.uuid4().hex
+        log.exception("internal error", extra={"request_id": request_id, "path": request.url.path})
         return error_response(
             500, "internal_error", "internal error; the traceback is in the server log", None, request_id
         )
@@ -302,8 +304,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             raise ServiceError(504, "deadline_exceeded", "the plan was computed after the request's deadline")
         response = encode(job, row, st.engine.info, started)
         st.metrics.decisions.labels(response.decision.planner).inc()
-        log.info("plan %s: %s p=%.4f total %.1f ms (batch %d)", job.request_id, response.decision.planner, response.confidence.top1,
-                 response.timings.total_ms, response.timings.batch_size)  # fmt: skip
+        log.info("plan", extra={"request_id": job.request_id, "decision": response.decision.planner, "top1": response.confidence.top1,
+                                "total_ms": round(response.timings.total_ms, 2), "batch_size": response.timings.batch_size})  # fmt: skip
         # Serialised here, once: returning the model would make FastAPI validate it again.
         return Response(response.model_dump_json(exclude_none=True), media_type="application/json")
 

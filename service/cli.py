@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import logging
 import sys
 
 from pydantic import ValidationError
 
+from .logs import configure
 from .settings import Settings
 
 
@@ -32,15 +32,14 @@ def main(argv: list[str] | None = None) -> int:
         where = ".".join(str(p) for p in first["loc"]) or "settings"
         print(f"vadv2-serve: error: {where}: {first['msg']}", file=sys.stderr)  # noqa: T201
         return 2
-    logging.basicConfig(
-        level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s %(message)s"
-    )
+    configure(settings.log_level, settings.log_format)
     import uvicorn
 
     from .app import create_app
 
+    # log_config=None: uvicorn's own loggers go through our handler (JSON lines too).
     uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level=settings.log_level,
-                timeout_graceful_shutdown=30)  # fmt: skip
+                timeout_graceful_shutdown=30, log_config=None)  # fmt: skip
     return 0
 
 

@@ -53,6 +53,9 @@ class Settings(BaseSettings):
     max_body_bytes: int = Field(16 << 20, ge=1024, description="request body size limit")
     warmup_runs: int = Field(3, ge=0, le=100, description="inference runs before readiness")
     log_level: str = Field("info", pattern="^(debug|info|warning|error)$", description="log level")
+    log_format: str = Field(
+        "json", pattern="^(json|text)$", description="json: one object per line with request_id; text: plain"
+    )
 
     @model_validator(mode="after")
     def _check(self) -> Settings:

@@ -321,3 +321,16 @@ def test_body_over_the_limit_is_refused_with_413(live_server):
         headers={"content-type": "application/json"},
     )
     assert r.status_code == 413 and r.json()["error"]["type"] == "payload_too_large"
+
+
+def test_logs_are_json_lines_with_request_ids(tiny_model_dir):
+    server = LiveServer(tiny_model_dir)
+    try:
+        info = httpx.get(server.url + "/model").json()
+        assert post(server, scene_request(info, request_id="trace-me")).status_code == 200
+    finally:
+        out = server.stop()
+    lines = [json.loads(line) for line in out.splitlines() if line.startswith("{")]
+    plans = [e for e in lines if e.get("msg") == "plan"]
+    assert plans and plans[0]["request_id"] == "trace-me" and plans[0]["decision"] in ("learned", "fallback")
+    assert all({"ts", "level", "logger", "msg"} <= set(e) for e in lines)
