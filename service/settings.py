@@ -31,9 +31,13 @@ class Settings(BaseSettings):
         "fp32", pattern="^(fp32|int8)$", description="planner graph: fp32 or int8 (if exported)"
     )
     threads: int = Field(0, ge=0, le=256, description="onnxruntime intra-op threads (0: all cores)")
-    max_batch_size: int = Field(4, ge=1, le=256, description="largest micro-batch")
+    # 1, measured: the default planner at batch 8 takes 124 ms per sample against 82 ms at batch 1
+    # on 2 cores (B x 4096 x D activations fall out of cache), so on CPU batching costs throughput.
+    max_batch_size: int = Field(1, ge=1, le=256, description="largest micro-batch")
+    # 0: no waiting; batches form from the requests that queued while the previous batch ran, so a
+    # lone request pays no delay and a loaded server still batches (when max_batch_size > 1).
     max_queue_delay_ms: float = Field(
-        2.0, ge=0, le=1000, description="how long the batcher waits to fill a batch"
+        0.0, ge=0, le=1000, description="how long the batcher waits to fill a batch"
     )
     max_queue_size: int = Field(
         64, ge=1, le=100_000, description="queued requests beyond which new ones get 429"
@@ -41,8 +45,11 @@ class Settings(BaseSettings):
     deadline_ms: float = Field(
         2000.0, gt=0, le=600_000, description="default per-request deadline (504 when exceeded)"
     )
+    # Provisional, from the open-loop threshold study of the default model (models/default/report.json):
+    # 0.13 hands over the least confident 10 % of test scenes, whose top-1 endpoint error is 3.1 m
+    # against 0.37 m for the rest. The closed-loop study (issue 7) should replace it.
     confidence_threshold: float = Field(
-        0.02, ge=0, le=1, description="top-1 probability below which the decision is fallback"
+        0.13, ge=0, le=1, description="top-1 probability below which the decision is fallback"
     )
     threshold_min: float = Field(0.0, ge=0, le=1, description="lowest threshold a request may ask for")
     threshold_max: float = Field(0.5, ge=0, le=1, description="highest threshold a request may ask for")
