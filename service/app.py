@@ -285,11 +285,22 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             job = decode(req, tensors, st.engine.info, st.settings, arrival)
         except InputError as exc:
             raise ServiceError(exc.status, "validation_error", str(exc), exc.field) from None
+        wait = st.drain_estimate_s()
+        if st.batcher.depth() and time.monotonic() + wait + st.batch_seconds > job.deadline:
+            # Admission control: a request that would expire in the queue is refused now (429,
+            # retry later) instead of waiting to become a 504.
+            st.metrics.rejections.labels("would_miss_deadline").inc()
+            raise ServiceError(
+                429,
+                "overloaded",
+                f"estimated queue wait {wait * 1000:.0f} ms would miss the deadline",
+                retry_after=wait,
+            )
         try:
             future = st.batcher.submit(job)
         except Overloaded as exc:
             st.metrics.rejections.labels("queue_full").inc()
-            raise ServiceError(429, "overloaded", str(exc), retry_after=st.drain_estimate_s()) from None
+            raise ServiceError(429, "overloaded", str(exc), retry_after=wait) from None
         st.metrics.queue_depth.set(st.batcher.depth())
         try:
             row, started = await asyncio.wait_for(

@@ -334,3 +334,16 @@ def test_logs_are_json_lines_with_request_ids(tiny_model_dir):
     plans = [e for e in lines if e.get("msg") == "plan"]
     assert plans and plans[0]["request_id"] == "trace-me" and plans[0]["decision"] in ("learned", "fallback")
     assert all({"ts", "level", "logger", "msg"} <= set(e) for e in lines)
+
+
+def test_requests_that_would_miss_their_deadline_are_refused_up_front(tiny_model_dir):
+    server = LiveServer(tiny_model_dir, max_queue_size=1000, max_batch_size=1, deadline_ms=40)
+    try:
+        info = httpx.get(server.url + "/model").json()
+        req = scene_request(info, candidates=np.zeros((200, 6, 2)).tolist())
+        with ThreadPoolExecutor(16) as pool:
+            codes = [r.status_code for r in pool.map(lambda _: post(server, req), range(64))]
+        assert 429 in codes and 200 in codes
+        assert 'vadv2_rejections_total{reason="would_miss_deadline"}' in httpx.get(server.url + "/metrics").text
+    finally:
+        server.stop()
