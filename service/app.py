@@ -87,7 +87,11 @@ class State:
         self.batcher: Batcher | None = None
         self.ready = False
         self.startup_seconds = 0.0
-        self.batch_seconds = 0.05  # running average of one batch's run time, for Retry-After
+        # Running average of the time one batch occupies the worker, for Retry-After and admission.
+        # Back-to-back batches are timed end to end, so the HTTP work that shares the cores with
+        # inference under load is counted (timing the graph alone underestimated by ~20 %).
+        self.batch_seconds = 0.05
+        self._last_batch_end = 0.0
 
     def drain_estimate_s(self) -> float:
         """Seconds until the current queue has drained: what a refused client should wait."""
@@ -97,7 +101,12 @@ class State:
     def on_batch(self, batch: list[Pending], started: float) -> None:
         m = self.metrics
         m.batch_size.observe(len(batch))
-        self.batch_seconds = 0.9 * self.batch_seconds + 0.1 * (time.monotonic() - started)
+        end = time.monotonic()
+        busy = started - self._last_batch_end < 0.005  # the worker went straight from one batch to this
+        self.batch_seconds = 0.9 * self.batch_seconds + 0.1 * (
+            end - (self._last_batch_end if busy else started)
+        )
+        self._last_batch_end = end
         job = batch[0].job
         m.inference.labels("planner").observe(job.timings.get("planner_ms", 0.0) / 1000.0)
         if any(p.job.images is not None for p in batch):
@@ -286,7 +295,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         except InputError as exc:
             raise ServiceError(exc.status, "validation_error", str(exc), exc.field) from None
         wait = st.drain_estimate_s()
-        if st.batcher.depth() and time.monotonic() + wait + st.batch_seconds > job.deadline:
+        # 1.2: margin for the estimate's own error; a refused request costs a retry, a late one a 504.
+        if st.batcher.depth() and time.monotonic() + 1.2 * (wait + st.batch_seconds) > job.deadline:
             # Admission control: a request that would expire in the queue is refused now (429,
             # retry later) instead of waiting to become a 504.
             st.metrics.rejections.labels("would_miss_deadline").inc()

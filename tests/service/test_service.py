@@ -344,6 +344,8 @@ def test_requests_that_would_miss_their_deadline_are_refused_up_front(tiny_model
         with ThreadPoolExecutor(16) as pool:
             codes = [r.status_code for r in pool.map(lambda _: post(server, req), range(64))]
         assert 429 in codes and 200 in codes
-        assert 'vadv2_rejections_total{reason="would_miss_deadline"}' in httpx.get(server.url + "/metrics").text
+        assert (
+            'vadv2_rejections_total{reason="would_miss_deadline"}' in httpx.get(server.url + "/metrics").text
+        )
     finally:
         server.stop()
