@@ -212,6 +212,14 @@ class _Base:
         self.retry = retry or RetryPolicy()
         self.binary = binary
 
+    def _backoff(self, attempt: int, exc: Exception) -> float:
+        """Seconds to wait before the next try; raises when this was the last one."""
+        if attempt == self.retry.attempts - 1:
+            if isinstance(exc, httpx.TransportError):
+                raise ServerError(f"cannot reach {self.url}: {exc}") from exc
+            raise exc
+        return self.retry.delay(attempt, getattr(exc, "retry_after", None))
+
     def _body(self, kwargs: dict) -> _Call:
         kwargs.setdefault("binary", self.binary)
         return build_plan_body(**kwargs)
@@ -244,11 +252,7 @@ class PlannerClient(_Base):
                 _raise_for(r)
                 return r
             except (OverloadedError, httpx.TransportError) as exc:
-                if attempt == self.retry.attempts - 1:
-                    if isinstance(exc, httpx.TransportError):
-                        raise ServerError(f"cannot reach {self.url}: {exc}") from exc
-                    raise
-                time.sleep(self.retry.delay(attempt, getattr(exc, "retry_after", None)))
+                time.sleep(self._backoff(attempt, exc))
         raise AssertionError("unreachable")
 
     def plan(self, scene: Mapping[str, Any], ego_state: Mapping[str, float] | Sequence[float], navi: str | int = "follow_lane",
@@ -309,11 +313,7 @@ class AsyncPlannerClient(_Base):
                 _raise_for(r)
                 return r
             except (OverloadedError, httpx.TransportError) as exc:
-                if attempt == self.retry.attempts - 1:
-                    if isinstance(exc, httpx.TransportError):
-                        raise ServerError(f"cannot reach {self.url}: {exc}") from exc
-                    raise
-                await asyncio.sleep(self.retry.delay(attempt, getattr(exc, "retry_after", None)))
+                await asyncio.sleep(self._backoff(attempt, exc))
         raise AssertionError("unreachable")
 
     async def plan(
