@@ -123,10 +123,6 @@ class VADv2Config:
         stride = 2 ** len(self.cnn_channels)
         return self.image_height // stride, self.image_width // stride
 
-    @property
-    def horizon(self) -> float:
-        return self.num_waypoints * self.dt
-
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 

@@ -4,7 +4,7 @@ numpy only (the service imports it without torch). Inputs:
     images     (history, H, W) uint8: the sensor stack, oldest frame first (see data/highway.py)
     navi       a navigation class name or index (config.navi_classes)
     ego_state  a mapping field -> value in SI units, or a vector in config.ego_state_fields order
-Outputs, batched by `stack_features`: images (B, history, H, W) uint8, navi (B, C) float32
+Outputs (`build_batch`): images (B, history, H, W) uint8, navi (B, C) float32
 one-hot, ego_state (B, E) float32.
 """
 
@@ -132,15 +132,3 @@ class FeatureSpec:
             )
         one_hot = np.eye(len(self.navi_classes), dtype=np.float32)[navi]
         return {"images": images, "navi": one_hot, "ego_state": ego}
-
-    def build(self, images, navi, ego_state) -> dict[str, np.ndarray]:
-        return {
-            "images": self.images(images),
-            "navi": self.navi(navi),
-            "ego_state": self.ego_state(ego_state),
-        }
-
-
-def stack_features(samples: Sequence[Mapping[str, np.ndarray]]) -> dict[str, np.ndarray]:
-    """A list of `FeatureSpec.build` results -> batched arrays (B, ...)."""
-    return {k: np.stack([s[k] for s in samples]) for k in samples[0]}

@@ -30,6 +30,10 @@ class PlannerOutput:
     # deterministic: the regressed trajectory (B, T, 2); probabilistic: None
     trajectory: torch.Tensor | None
 
+    def float(self) -> PlannerOutput:
+        """fp32 copy (losses and metrics run in fp32 after a bf16 autocast forward)."""
+        return PlannerOutput(*(None if t is None else t.float() for t in (self.logits, self.trajectory)))
+
 
 class ProbabilisticPlanner(nn.Module):
     """logit(a) = MLP(phi(E(a), E_scene) + E_navi + E_state)  (Eq. 3, before normalisation)."""

@@ -175,8 +175,7 @@ def validate(
         batch = {k: v.to(device) for k, v in make(index[start : start + args.batch_size]).items()}
         with autocast(args, device):
             out, pred = model(batch["images"], batch["navi"], batch["ego_state"])
-        out.logits = None if out.logits is None else out.logits.float()
-        out.trajectory = None if out.trajectory is None else out.trajectory.float()
+        out = out.float()
         pred = {k: v.float() for k, v in pred.items()}
         parts = vadv2_loss(config, out, pred, batch, batch["target_index"], None)
         for k, v in parts.items():
@@ -280,8 +279,7 @@ def main(argv: list[str] | None = None) -> int:
             vocab_index = None if vocab_index is None else vocab_index.to(device)
             with autocast(args, device):
                 out_, pred = ddp(batch["images"], batch["navi"], batch["ego_state"], vocab_index)
-            out_.logits = None if out_.logits is None else out_.logits.float()
-            out_.trajectory = None if out_.trajectory is None else out_.trajectory.float()
+            out_ = out_.float()
             parts = vadv2_loss(
                 config,
                 out_,
