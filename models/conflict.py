@@ -11,6 +11,8 @@ import numpy as np
 
 EGO_LENGTH, EGO_WIDTH = 5.0, 2.0  # highway-env's vehicle box, metres
 LANE_HALF_WIDTH = 2.0  # highway-env lanes are 4 m; "on road" = within half a lane of a centreline
+# m: how far ahead lanes are recorded (data/highway.py) and so predicted; a lane reaching it goes on
+MAP_AHEAD = 80.0
 
 
 def trajectory_headings(trajectories: np.ndarray) -> np.ndarray:
@@ -115,3 +117,22 @@ def conflict_labels(
     )
     lanes = map_points[map_valid & (map_classes == 0)]
     return hit | off_road(vocabulary, lanes, reach)
+
+
+def perceived_conflicts(
+    trajectories: np.ndarray, perception: dict[str, np.ndarray], reach: float, threshold: float = 0.5
+) -> np.ndarray:
+    """The rule-based wrapper's check: (N, T, 2) trajectories vs the scene encoder's *predicted*
+    agents and lanes for one sample (the encoder graph's agent_* / map_* outputs, batch row) ->
+    (N,) bool conflict flags.
+
+    An agent or lane counts when its existence probability (sigmoid of the logit) exceeds
+    `threshold`; each agent moves along its most likely motion mode."""
+    exists = 1.0 / (1.0 + np.exp(-perception["agent_logits"])) > threshold  # (Q,)
+    boxes = perception["agent_boxes"][exists].copy()  # (A, 6)
+    boxes[:, 2:4] = np.maximum(boxes[:, 2:4], 0.0)
+    modes = perception["agent_mode_logits"][exists].argmax(-1)  # (A,)
+    future = perception["agent_motion"][exists][np.arange(len(modes)), modes]  # (A, T, 2)
+    hit = collides(trajectories, boxes, future, np.ones(future.shape[:2], dtype=bool))
+    lane = 1.0 / (1.0 + np.exp(-perception["map_logits"][:, 0])) > threshold  # class 0: lane centreline
+    return hit | off_road(trajectories, perception["map_points"][lane], reach)

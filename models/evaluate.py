@@ -1,4 +1,5 @@
-"""`vadv2-eval open-loop`: the paper's open-loop metrics on the test seeds.
+"""`vadv2-eval open-loop`: the paper's open-loop metrics on the test seeds (`vadv2-eval
+closed-loop`, driving with the planner in the loop, lives in closed_loop.py).
 
     vadv2-eval open-loop runs/vadv2/best.pt --baseline runs/det/best.pt --out report.json
 
@@ -19,7 +20,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from . import closed_loop
 from .checkpoint import CheckpointError, load_checkpoint
+from .closed_loop import POLICIES, SEED_BASE
 from .config import VADv2Config
 from .data.dataset import DemoSplit, load_split
 from .features import FeatureSpec
@@ -183,8 +186,48 @@ def main(argv: list[str] | None = None) -> int:
     ol.add_argument("--max-samples", type=int, default=0, help="evaluate only the first N samples (0: all)")
     ol.add_argument("--out", default="report.json", help="JSON report path")
     ol.add_argument("--picture", help="PNG of one scene with the top-K trajectories coloured by probability")
+    from .data.highway import SCENES
+
+    cl = sub.add_parser(
+        "closed-loop", help="drive highway-env with the planner in the loop (see models/closed_loop.py)"
+    )
+    src = cl.add_mutually_exclusive_group()
+    src.add_argument("--url", help="a running vadv2-serve, called through the SDK")
+    src.add_argument("--model-dir", help="an exported model run in-process (default: the shipped one)")
+    cl.add_argument("--baseline", help="deterministic-planner checkpoint for the 'deterministic' policy")
+    cl.add_argument(
+        "--policies", default=",".join(POLICIES), help=f"comma-separated, from {','.join(POLICIES)}"
+    )
+    cl.add_argument("--episodes", type=int, default=50, help="episodes per policy (default 50)")
+    cl.add_argument(
+        "--split", default="test", choices=sorted(SEED_BASE), help="closed-loop seed range (default test)"
+    )
+    cl.add_argument("--seed", type=int, help="first seed, overriding the split's range")
+    cl.add_argument(
+        "--env",
+        default=",".join(SCENES),
+        help="comma-separated scene families or highway-env ids, in rotation",
+    )
+    cl.add_argument("--env-config", help="JSON object of highway-env configuration overrides")
+    cl.add_argument("--duration", type=float, default=30.0, help="episode length in seconds (default 30)")
+    cl.add_argument(
+        "--threshold", type=float, help="confidence threshold of vadv2-switch (default: the service's)"
+    )
+    cl.add_argument(
+        "--thresholds", help="comma-separated thresholds for the switching study (vadv2-switch at each)"
+    )
+    cl.add_argument("--workers", type=int, default=2, help="episode processes (default 2)")
+    cl.add_argument("--threads", type=int, default=1, help="inference threads per process (default 1)")
+    cl.add_argument(
+        "--out", default="closed-loop.json", help="results JSON; .md and .png are written beside it"
+    )
+    cl.add_argument("--gif", help="also write an animated GIF of one episode with the top-K drawn")
+    cl.add_argument("--gif-policy", default="vadv2-filter", choices=POLICIES, help="policy shown in the GIF")
+    cl.add_argument("--gif-episode", type=int, default=0, help="which of the seeds the GIF shows")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+    if args.command == "closed-loop":
+        return closed_loop.run(args)
     torch.set_num_threads(max(torch.get_num_threads(), 1))
     return open_loop(args)
 

@@ -357,7 +357,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             num_waypoints=info.vocabulary.shape[1], dt=info.dt, navi_classes=list(info.spec.navi_classes),
             ego_state_fields=list(info.spec.ego_state_fields),
             scene_groups=[GroupSpec(name=g, default_size=s, d_model=info.d_model) for g, s in info.groups],
-            image_shape=list(info.spec.image_shape), planner_inputs=m["planner"]["inputs"], encoder_inputs=m["encoder"]["inputs"],
+            image_shape=list(info.spec.image_shape), config=m["config"], planner_inputs=m["planner"]["inputs"], encoder_inputs=m["encoder"]["inputs"],
             parity=m.get("parity", {}), vocabulary=info.vocabulary.tolist() if vocabulary else None,
         )  # fmt: skip
 

@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from vadv2.models.conflict import MAP_AHEAD, perceived_conflicts
 from vadv2.models.features import FeatureError
 
 from .engine import Engine, ModelInfo
@@ -23,6 +24,7 @@ from .protocol import (
     PlanRequest,
     PlanResponse,
     RankedTrajectory,
+    RuleFilterReport,
     Timings,
     Waypoint,
 )
@@ -52,6 +54,7 @@ class PlanJob:
     top_k: int
     threshold: float
     return_distribution: bool
+    rule_filter: bool
     arrival: float  # time.monotonic()
     deadline: float  # time.monotonic() after which the job is not run
     decode_ms: float = 0.0
@@ -218,6 +221,11 @@ def decode(
     has_images = req.images is not None or "images" in arrays
     if has_scene == has_images:
         raise InputError("scene", "send exactly one of an encoded scene (scene or scene_tokens) or images")
+    if req.rule_filter and not has_images:
+        raise InputError(
+            "rule_filter",
+            "needs images: it checks trajectories against the encoder's predicted agents and lanes",
+        )
     try:
         ego = info.spec.ego_state(arrays.get("ego_state", req.ego_state))
     except FeatureError as exc:
@@ -246,6 +254,7 @@ def decode(
         top_k=req.top_k,
         threshold=threshold,
         return_distribution=req.return_distribution,
+        rule_filter=req.rule_filter,
         arrival=arrival,
         deadline=arrival + deadline_ms / 1000.0,
         decode_ms=(time.perf_counter() - start) * 1000.0,
@@ -266,18 +275,21 @@ def _pad(arrays: list[np.ndarray], fill: Any = 0) -> np.ndarray:
 
 def run_batch(engine: Engine, jobs: list[PlanJob]) -> list[dict[str, np.ndarray]]:
     """Runs one micro-batch (all jobs share K) and returns each job's rows of the outputs. Image
-    jobs go through the encoder first; then every job's tokens are padded to the batch's longest
-    group (padding is masked out, so it changes no score)."""
+    jobs go through the encoder first (their rows also carry its agent_* / map_* predictions, for
+    the rule filter); then every job's tokens are padded to the batch's longest group (padding is
+    masked out, so it changes no score)."""
     info = engine.info
     encoder_ms = 0.0
     image_jobs = [j for j in jobs if j.images is not None]
     encoded: dict[int, dict[str, tuple[np.ndarray, np.ndarray]]] = {}
+    perception: dict[int, dict[str, np.ndarray]] = {}
     if image_jobs:
         start = time.perf_counter()
         out = engine.run_encoder(np.stack([j.images for j in image_jobs]))
         encoder_ms = (time.perf_counter() - start) * 1000.0
         for row, job in enumerate(image_jobs):
             encoded[id(job)] = {g: (out[f"{g}_tokens"][row], out[f"{g}_mask"][row]) for g, _ in info.groups}
+            perception[id(job)] = {k: v[row] for k, v in out.items() if k.startswith(("agent_", "map_"))}
     scenes = [j.scene if j.scene is not None else encoded[id(j)] for j in jobs]
     feeds = {}
     for g, _ in info.groups:
@@ -296,7 +308,7 @@ def run_batch(engine: Engine, jobs: list[PlanJob]) -> list[dict[str, np.ndarray]
             planner_ms=planner_ms,
             batch_size=len(jobs),
         )
-        rows.append({k: v[i] for k, v in result.items()})
+        rows.append({**perception.get(id(job), {}), **{k: v[i] for k, v in result.items()}})
     return rows
 
 
@@ -321,9 +333,17 @@ def encode(job: PlanJob, row: dict[str, np.ndarray], info: ModelInfo, started: f
     vocab_probs, cand_probs = row["probabilities"], row["candidate_probabilities"]
     probs = np.concatenate([vocab_probs, cand_probs])  # (N + K,)
     n = len(vocab_probs)
-    k = min(job.top_k, len(probs))
-    top = np.argpartition(-probs, k - 1)[:k]
-    top = top[np.argsort(-probs[top], kind="stable")]
+    ranked_probs, report = probs, None
+    if job.rule_filter:
+        everything = np.concatenate([info.vocabulary, job.candidates])  # (N + K, T, 2)
+        conflict = perceived_conflicts(everything, row, reach=MAP_AHEAD)
+        kept = int((~conflict).sum())
+        report = RuleFilterReport(dropped=int(conflict.sum()), kept=kept, all_conflicting=kept == 0)
+        if kept:
+            ranked_probs = np.where(conflict, -1.0, probs)  # conflicting entries rank below every real one
+    k = min(job.top_k, report.kept if report is not None and report.kept else len(probs))
+    top = np.argpartition(-ranked_probs, k - 1)[:k]
+    top = top[np.argsort(-ranked_probs[top], kind="stable")]
     steps = (np.arange(info.vocabulary.shape[1]) + 1) * info.dt
     ranked = []
     for rank, idx in enumerate(top, 1):
@@ -334,13 +354,13 @@ def encode(job: PlanJob, row: dict[str, np.ndarray], info: ModelInfo, started: f
             probability=float(probs[idx]),
             waypoints=[Waypoint(t=float(t), x=float(x), y=float(y)) for t, (x, y) in zip(steps, traj, strict=True)],
         ))  # fmt: skip
+    # Confidence is the model's, over the unfiltered distribution (the paper's switching signal).
     conf = confidence_of(probs)
     learned = conf.top1 >= job.threshold
-    decision = Decision(
-        planner="learned" if learned else "fallback",
-        threshold=job.threshold,
-        reason=f"top-1 probability {conf.top1:.4f} {'>=' if learned else '<'} threshold {job.threshold:.4f}",
-    )
+    reason = f"top-1 probability {conf.top1:.4f} {'>=' if learned else '<'} threshold {job.threshold:.4f}"
+    if report is not None and report.all_conflicting:
+        learned, reason = False, "every trajectory conflicts with the predicted agents or lanes"
+    decision = Decision(planner="learned" if learned else "fallback", threshold=job.threshold, reason=reason)
     encode_ms = (time.perf_counter() - t0) * 1000.0
     now = time.monotonic()
     timings = Timings(
@@ -351,5 +371,5 @@ def encode(job: PlanJob, row: dict[str, np.ndarray], info: ModelInfo, started: f
     return PlanResponse(
         request_id=job.request_id, trajectories=ranked, confidence=conf, decision=decision,
         model=ModelRef(name=info.name, version=info.version, checksum=info.checksum), timings=timings,
-        distribution=[float(p) for p in vocab_probs] if job.return_distribution else None,
+        distribution=[float(p) for p in vocab_probs] if job.return_distribution else None, rule_filter=report,
     )  # fmt: skip

@@ -39,6 +39,11 @@ class PlanOptions(Request):
     request_id: str | None = Field(
         None, max_length=128, description="echoed in the response and logs; generated when absent"
     )
+    rule_filter: bool = Field(
+        False,
+        description="rule-based wrapper: drop trajectories that hit the encoder's predicted agents (along their "
+        "most likely motion) or leave its predicted lanes before ranking; image requests only",
+    )
 
 
 class SceneGroupInput(Request):
@@ -102,6 +107,14 @@ class Decision(BaseModel):
     reason: str
 
 
+class RuleFilterReport(BaseModel):
+    dropped: int = Field(description="vocabulary entries and candidates removed as conflicting")
+    kept: int = Field(description="trajectories left to rank")
+    all_conflicting: bool = Field(
+        description="every trajectory conflicts: the unfiltered ranking is returned and the decision is fallback"
+    )
+
+
 class ModelRef(BaseModel):
     name: str
     version: str
@@ -127,6 +140,9 @@ class PlanResponse(BaseModel):
     timings: Timings
     distribution: list[float] | None = Field(
         None, description="probability per vocabulary entry, when asked for"
+    )
+    rule_filter: RuleFilterReport | None = Field(
+        None, description="when the rule-based wrapper was asked for"
     )
 
 
@@ -161,6 +177,7 @@ class ModelSummary(BaseModel):
     ego_state_fields: list[str]
     scene_groups: list[GroupSpec]
     image_shape: list[int] = Field(description="(history, H, W) uint8 sensor stack")
+    config: dict = Field(description="the model's VADv2Config (sensor layout, vocabulary and decoder sizes)")
     planner_inputs: list[dict]
     encoder_inputs: list[dict]
     parity: dict

@@ -79,6 +79,7 @@ class Plan:
     model: dict
     timings: dict
     distribution: np.ndarray | None = None
+    rule_filter: dict | None = None  # {"dropped", "kept", "all_conflicting"} when asked for
     raw: dict = field(default_factory=dict, repr=False)
 
     @property
@@ -100,7 +101,8 @@ class Plan:
             sources=[t["source"] for t in ranked], indices=np.array([t["index"] for t in ranked]),
             confidence=Confidence(**body["confidence"]), decision=body["decision"]["planner"],
             threshold=body["decision"]["threshold"], reason=body["decision"]["reason"], model=body["model"], timings=body["timings"],
-            distribution=None if body.get("distribution") is None else np.asarray(body["distribution"], np.float32), raw=body,
+            distribution=None if body.get("distribution") is None else np.asarray(body["distribution"], np.float32),
+            rule_filter=body.get("rule_filter"), raw=body,
         )  # fmt: skip
 
 
@@ -156,11 +158,11 @@ def build_plan_body(
     *, scene: Mapping[str, np.ndarray | tuple[np.ndarray, np.ndarray]] | None = None, images: Any = None,
     navi: str | int = "follow_lane", ego_state: Mapping[str, float] | Sequence[float], candidates: np.ndarray | None = None,
     top_k: int = 5, return_distribution: bool = False, confidence_threshold: float | None = None,
-    deadline_ms: float | None = None, request_id: str | None = None, binary: bool = True,
+    deadline_ms: float | None = None, request_id: str | None = None, rule_filter: bool = False, binary: bool = True,
 ) -> _Call:  # fmt: skip
     """The /plan body for an encoded scene (group -> tokens (M, D) or (tokens, mask)) or images."""
     options = {"top_k": top_k, "return_distribution": return_distribution, "confidence_threshold": confidence_threshold,
-               "deadline_ms": deadline_ms, "request_id": request_id}  # fmt: skip
+               "deadline_ms": deadline_ms, "request_id": request_id, "rule_filter": rule_filter or None}  # fmt: skip
     options = {k: v for k, v in options.items() if v is not None}
     arrays: dict[str, np.ndarray] = {}
     for name, value in (scene or {}).items():

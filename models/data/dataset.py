@@ -15,10 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..conflict import conflict_labels
+from ..conflict import MAP_AHEAD, conflict_labels
 from ..features import FeatureSpec
 from ..vocabulary import best_match
-from .highway import MAP_AHEAD
 from .generate import SAMPLE_KEYS
 
 log = logging.getLogger(__name__)

@@ -26,6 +26,7 @@ from highway_env.vehicle.behavior import IDMVehicle  # noqa: E402
 from highway_env.vehicle.kinematics import Vehicle  # noqa: E402
 
 from ..config import VADv2Config  # noqa: E402
+from ..conflict import MAP_AHEAD  # noqa: E402
 
 EGO_COLOR = (50, 200, 0)  # drawn the same in demonstrations and closed loop, whoever drives
 SIM_FREQUENCY = 10  # Hz; a multiple of the 2 Hz policy rate, else highway-env drifts in time
@@ -33,7 +34,7 @@ POLICY_FREQUENCY = 2  # Hz: one sample per 0.5 s waypoint step
 MAX_AGENTS = 16
 MAX_POLYLINES = 16
 AGENT_RANGE = 80.0  # m, agents this close are recorded
-MAP_BEHIND, MAP_AHEAD = 20.0, 80.0  # m, the stretch of lanes recorded around the ego
+MAP_BEHIND = 20.0  # m of lanes recorded behind the ego; MAP_AHEAD (conflict.py) ahead
 
 # Scene families and their variations: (env id, config overrides). Densities and lane counts vary
 # so that lane changes, overtakes and merges all appear.
@@ -47,9 +48,12 @@ SCENES: dict[str, tuple[str, dict]] = {
 }
 
 
-def make_env(scene: str, config: VADv2Config, duration: float = 30.0, extra: dict | None = None) -> gym.Env:
+def make_env(
+    scene: str, config: VADv2Config, duration: float = 30.0, extra: dict | None = None, render_mode: str | None = None
+) -> gym.Env:
     """An environment whose observation is the model's sensor: a stack of ego-centred grayscale
-    frames, (history, W, H) as highway-env returns it (see `frames_to_sensor`)."""
+    frames, (history, W, H) as highway-env returns it (see `frames_to_sensor`). `scene` is one of
+    SCENES or any highway-env id; `extra` overrides its configuration."""
     env_id, overrides = SCENES[scene] if scene in SCENES else (scene, {})
     env_config = {
         **overrides,
@@ -67,7 +71,7 @@ def make_env(scene: str, config: VADv2Config, duration: float = 30.0, extra: dic
         },
         **(extra or {}),
     }
-    return gym.make(env_id, config=env_config)
+    return gym.make(env_id, config=env_config, render_mode=render_mode)
 
 
 def frames_to_sensor(obs: np.ndarray) -> np.ndarray:
@@ -76,11 +80,11 @@ def frames_to_sensor(obs: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(np.swapaxes(obs, 1, 2))
 
 
-def install_expert(env: gym.Env, rng: np.random.Generator) -> IDMVehicle:
-    """Replace the ego with highway-env's IDM + MOBIL vehicle; a target speed above traffic makes
-    MOBIL overtake. The route carries over from the original ego."""
+def install_expert(env: gym.Env, rng: np.random.Generator, cls: type[IDMVehicle] = IDMVehicle) -> IDMVehicle:
+    """Replace the ego with highway-env's IDM + MOBIL vehicle (or a subclass); a target speed
+    above traffic makes MOBIL overtake. The route carries over from the original ego."""
     base = env.unwrapped
-    expert = IDMVehicle.create_from(base.vehicle)
+    expert = cls.create_from(base.vehicle)
     expert.target_speed = float(rng.uniform(24.0, 34.0))
     expert.color = EGO_COLOR
     road = base.road

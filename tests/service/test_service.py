@@ -108,6 +108,36 @@ def test_plan_from_images_array_and_png(live_server, info):
     assert r2.json()["timings"]["encoder_ms"] > 0
 
 
+def test_rule_filter_ranks_only_trajectories_clear_of_the_predicted_scene(live_server, info, tiny_model_dir):
+    import onnxruntime as ort
+
+    from vadv2.models.conflict import MAP_AHEAD, perceived_conflicts
+
+    frames = images_array(info, seed=8)
+    body = {"images": to_base64(frames), "navi": 0, "ego_state": [20, 0, 0, 0, 0], "top_k": 8,
+            "return_distribution": True}  # fmt: skip
+    plain = post(live_server, body).json()
+    filtered = post(live_server, {**body, "rule_filter": True}).json()
+    assert "rule_filter" not in plain
+    # The check the server ran, redone here from the exported encoder's own predictions.
+    encoder = ort.InferenceSession(str(tiny_model_dir / "encoder.onnx"), providers=["CPUExecutionProvider"])
+    names = [o.name for o in encoder.get_outputs()]
+    out = dict(zip(names, encoder.run(None, {"images": frames[None]}), strict=True))
+    perception = {k: v[0] for k, v in out.items() if k.startswith(("agent_", "map_"))}
+    vocab = np.load(tiny_model_dir / "vocabulary.npy")
+    conflict = perceived_conflicts(vocab, perception, reach=MAP_AHEAD)
+    report = filtered["rule_filter"]
+    assert report == {
+        "dropped": int(conflict.sum()),
+        "kept": int((~conflict).sum()),
+        "all_conflicting": False,
+    }
+    probs = np.asarray(plain["distribution"])
+    expected = [i for i in np.argsort(-probs, kind="stable") if not conflict[i]][:8]
+    assert [t["index"] for t in filtered["trajectories"]] == expected
+    assert filtered["confidence"] == plain["confidence"]
+
+
 def test_candidates_are_scored_beside_the_vocabulary(live_server, info):
     vocab = np.asarray(
         httpx.get(live_server.url + "/model", params={"vocabulary": "true"}).json()["vocabulary"]
@@ -135,6 +165,7 @@ def test_candidates_are_scored_beside_the_vocabulary(live_server, info):
         ({"confidence_threshold": 0.99}, "confidence_threshold"),
         ({"unexpected": 1}, "unexpected"),
         ({"candidates": [[[0.0, 0.0]]]}, "candidates"),
+        ({"rule_filter": True}, "rule_filter"),
     ],
 )
 def test_bad_fields_get_422_naming_the_field(live_server, info, change, field):

@@ -1,0 +1,55 @@
+import numpy as np
+
+from vadv2.models.conflict import MAP_AHEAD, collides, conflict_labels, off_road, perceived_conflicts
+
+
+def straight(speed: float, lateral_end: float = 0.0, t: int = 6) -> np.ndarray:
+    """(T, 2) waypoints at 0.5 s, drifting linearly to `lateral_end` metres left."""
+    k = np.arange(1, t + 1)
+    return np.stack([speed * 0.5 * k, lateral_end * k / t], -1).astype(np.float32)
+
+
+def test_collision_needs_the_same_place_at_the_same_time():
+    trajs = np.stack([straight(20.0), straight(5.0), straight(20.0, lateral_end=8.0)])  # (3, T, 2)
+    # One car 40 m ahead in our lane, standing still.
+    boxes = np.array([[40.0, 0.0, 5.0, 2.0, 1.0, 0.0]], np.float32)
+    future = np.zeros((1, 6, 2), np.float32)
+    hit = collides(trajs, boxes, future, np.ones((1, 6), bool))
+    assert hit.tolist() == [True, False, False]  # fast hits it; slow stops short; the lane change passes
+    # The same car driving away at our speed is never reached.
+    moving = np.cumsum(np.full((1, 6, 2), [10.0, 0.0], np.float32), axis=1)
+    assert not collides(trajs, boxes, moving, np.ones((1, 6), bool)).any()
+
+
+def test_off_road_is_more_than_half_a_lane_from_every_centreline():
+    lanes = np.stack([np.stack([np.linspace(-20, MAP_AHEAD, 10), np.full(10, y)], -1) for y in (0.0, 4.0)])
+    trajs = np.stack([straight(20.0), straight(20.0, lateral_end=4.0), straight(20.0, lateral_end=-3.0)])
+    assert off_road(trajs, lanes, MAP_AHEAD).tolist() == [False, False, True]
+
+
+def test_perceived_conflicts_use_confident_predictions_and_their_likely_motion():
+    trajs = np.stack([straight(20.0), straight(20.0, lateral_end=4.0), straight(20.0, lateral_end=-3.0)])
+    q, modes = 3, 2
+    stopped = np.zeros((6, 2))
+    away = np.cumsum(np.full((6, 2), [10.0, 0.0]), axis=0)
+    perception = {
+        # agent 0: 40 m ahead in our lane, mode 1 (standing) most likely; agent 1 in the left lane,
+        # but not believed to exist; agent 2: padding far away.
+        "agent_logits": np.array([4.0, -4.0, -6.0]),
+        "agent_boxes": np.array([[40, 0, 5, 2, 1, 0], [40, 4, 5, 2, 1, 0], [300, 0, 5, 2, 1, 0]], np.float32),
+        "agent_motion": np.stack([np.stack([away, stopped])] * q).astype(np.float32),  # (Q, modes, T, 2)
+        "agent_mode_logits": np.array([[0.0, 2.0]] * q),
+        "map_logits": np.array([[3.0, -3.0], [3.0, -3.0], [-3.0, 3.0]]),  # two lanes, one boundary
+        "map_points": np.stack(
+            [np.stack([np.linspace(-20, MAP_AHEAD, 10), np.full(10, y)], -1) for y in (0.0, 4.0, -2.0)]
+        ).astype(np.float32),
+    }
+    assert perception["agent_motion"].shape == (q, modes, 6, 2)
+    flags = perceived_conflicts(trajs, perception, reach=MAP_AHEAD)
+    assert flags.tolist() == [True, False, True]  # blocked lane; free left lane; off the road
+    # The ground-truth labeller agrees when given the same scene as truth.
+    truth = conflict_labels(
+        trajs, perception["agent_boxes"][:1], stopped[None].astype(np.float32), np.ones((1, 6), bool),
+        np.ones(1, bool), perception["map_points"][:2], np.zeros(2, np.int64), np.ones(2, bool), MAP_AHEAD,
+    )  # fmt: skip
+    assert truth.tolist() == flags.tolist()
