@@ -2,6 +2,7 @@
 # vadv2-serve images. Build from the repository root:
 #   docker build -f docker/Dockerfile --target runtime -t vadv2-serve .
 #   docker build -f docker/Dockerfile --target trainer -t vadv2-train .
+#   docker build -f docker/Dockerfile --target ray -t vadv2-serve-ray .    # KubeRay (k8s/rayservice.yaml)
 
 # ---- runtime: the service, no torch -------------------------------------------------------
 FROM python:3.11-slim AS runtime
@@ -36,3 +37,14 @@ RUN pip install --extra-index-url https://download.pytorch.org/whl/cpu ".[train,
 USER vadv2
 VOLUME ["/data", "/runs"]
 ENTRYPOINT ["vadv2-train"]
+
+# ---- ray: Ray's own image plus our package, for KubeRay (docker/k8s/rayservice.yaml) ----------
+# Ray's image runs as its non-root user "ray"; KubeRay starts the Ray processes, so no entry point.
+FROM rayproject/ray:2.61.0-py311-cpu AS ray
+WORKDIR /home/ray/vadv2
+COPY --chown=ray pyproject.toml README.md ./
+COPY --chown=ray models ./models
+COPY --chown=ray exporter ./exporter
+COPY --chown=ray service ./service
+RUN pip install --no-cache-dir ".[ray]"
+EXPOSE 8000

@@ -248,6 +248,7 @@ class Episode:
     seed: int
     crashed: bool
     crash_time_s: float | None
+    crash_partner_xy: list[float] | None  # where the vehicle we hit was, ego frame (x forward, y left), m
     offroad_s: float
     progress_m: float
     duration_s: float
@@ -342,15 +343,31 @@ def run_episode(
             recorder.append(_snapshot(env, ego, proposal, config.dt))
         _, _, terminated, truncated, _ = env.step(None)
         done = terminated or truncated or ego.crashed
+    partner = _crash_partner(env, ego) if ego.crashed else None
     env.close()
     jerk, lat_mean, lat_p95 = comfort(ego.trace)
     return Episode(
         policy=policy, threshold=threshold, scene=scene, seed=seed, crashed=bool(ego.crashed),
-        crash_time_s=round(ego.clock, 2) if ego.crashed else None, offroad_s=round(ego.offroad_s, 2),
+        crash_time_s=round(ego.clock, 2) if ego.crashed else None, crash_partner_xy=partner, offroad_s=round(ego.offroad_s, 2),
         progress_m=round(ego.progress, 2), duration_s=round(ego.clock, 2), planning_steps=steps,
         fallback_steps=int(fallbacks), mean_abs_jerk=jerk, mean_abs_lat_accel=lat_mean, p95_abs_lat_accel=lat_p95,
         latency_ms=[round(x, 2) for x in latency],
     )  # fmt: skip
+
+
+def _crash_partner(env, ego) -> list[float] | None:
+    """Ego-frame position of the nearest other crashed vehicle: in front means we ran into it
+    (speed control), beside means a lane change cut it off, behind means it ran into us."""
+    from .data.highway import to_ego
+
+    others = [v for v in env.unwrapped.road.vehicles if v is not ego and v.crashed]
+    if not others:
+        return None
+    near = min(others, key=lambda v: float(np.hypot(*(v.position - ego.position))))
+    return [
+        round(float(c), 2)
+        for c in to_ego(np.asarray(near.position), np.asarray(ego.position), float(ego.heading))
+    ]
 
 
 def _episode_job(args: tuple) -> dict:
@@ -391,6 +408,16 @@ def summarize(episodes: list[dict], reference: dict[tuple[str, int], float]) -> 
         "latency_ms_p50": float(np.median(lat)) if len(lat) else None,
         "latency_ms_p95": float(np.percentile(lat, 95)) if len(lat) else None,
     }
+
+
+def recommend_threshold(study: list[dict], max_fallback: float = 0.20) -> float | None:
+    """The threshold with the fewest collisions among those handing at most `max_fallback` of the
+    steps to the rule-based planner (ties: the higher driving score). Run it on the val split:
+    choosing on test seeds would tune on them."""
+    allowed = [r for r in study if r["fallback_rate"] <= max_fallback]
+    if not allowed:
+        return None
+    return min(allowed, key=lambda r: (r["collision_rate"], -r["driving_score"]))["threshold"]
 
 
 def targets(policies: dict) -> dict:
@@ -486,6 +513,8 @@ def markdown(report: dict) -> str:
         for row in report["threshold_study"]:
             lines.append(f"| {row['threshold']:.3f} | {row['collision_rate']:.1%} | {row['fallback_rate']:.1%} | "
                          f"{row['progress_m']:.0f} | {row['driving_score']:.3f} |")  # fmt: skip
+        rec = report.get("recommended_threshold")
+        lines += ["", f"Fewest collisions at <= 20 % fallback: threshold {'none' if rec is None else rec}"]
     return "\n".join(lines) + "\n"
 
 
@@ -591,6 +620,7 @@ def run(args) -> int:
         report["threshold_study"] = [
             {"threshold": t, **summarize(by_run[("vadv2-switch", t)], reference)} for t in study
         ]
+        report["recommended_threshold"] = recommend_threshold(report["threshold_study"])
     report["targets"] = targets(report["policies"])
     report["episodes"] = results
     if args.gif:

@@ -222,7 +222,7 @@ def main(argv: list[str] | None = None) -> int:
         "--out", default="closed-loop.json", help="results JSON; .md and .png are written beside it"
     )
     cl.add_argument("--gif", help="also write an animated GIF of one episode with the top-K drawn")
-    cl.add_argument("--gif-policy", default="vadv2-filter", choices=POLICIES, help="policy shown in the GIF")
+    cl.add_argument("--gif-policy", default="vadv2-switch", choices=POLICIES, help="policy shown in the GIF")
     cl.add_argument("--gif-episode", type=int, default=0, help="which of the seeds the GIF shows")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")

@@ -6,6 +6,8 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import os
+import socket
 import time
 import uuid
 from contextlib import asynccontextmanager
@@ -120,13 +122,18 @@ class State:
         self.metrics.rejections.labels("deadline").inc()
 
 
+INSTANCE_HEADER = b"x-vadv2-instance"
+
+
 class Instrument:
     """Pure ASGI middleware (cheaper per request than Starlette's BaseHTTPMiddleware): refuses
-    bodies over the size limit up front and records request duration by route template and status
-    class, leaving the metrics and health routes out."""
+    bodies over the size limit up front, records request duration by route template and status
+    class (leaving the metrics and health routes out), and names the answering process in an
+    x-vadv2-instance header, so clients behind a load balancer or Ray see which replica served them."""
 
     def __init__(self, app, state: State):
         self.app, self.state = app, state
+        self.instance = f"{socket.gethostname()}-{os.getpid()}".encode()
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
@@ -145,6 +152,10 @@ class Instrument:
             nonlocal status
             if message["type"] == "http.response.start":
                 status = message["status"]
+                message = {
+                    **message,
+                    "headers": [*message.get("headers", []), (INSTANCE_HEADER, self.instance)],
+                }
             await send(message)
 
         try:

@@ -45,11 +45,12 @@ class Settings(BaseSettings):
     deadline_ms: float = Field(
         2000.0, gt=0, le=600_000, description="default per-request deadline (504 when exceeded)"
     )
-    # Provisional, from the open-loop threshold study of the default model (models/default/report.json):
-    # 0.13 hands over the least confident 10 % of test scenes, whose top-1 endpoint error is 3.1 m
-    # against 0.37 m for the rest. The closed-loop study (issue 7) should replace it.
+    # From the closed-loop threshold study of the default model on validation seeds
+    # (models/default/closed-loop-val.md): 0.15 had the fewest collisions among thresholds handing at
+    # most 20 % of planning steps to the rule-based planner (2 of 30 episodes, 17 % fallback; 0.13:
+    # 5 of 30; 0.20: none, at 27 % fallback).
     confidence_threshold: float = Field(
-        0.13, ge=0, le=1, description="top-1 probability below which the decision is fallback"
+        0.15, ge=0, le=1, description="top-1 probability below which the decision is fallback"
     )
     threshold_min: float = Field(0.0, ge=0, le=1, description="lowest threshold a request may ask for")
     threshold_max: float = Field(0.5, ge=0, le=1, description="highest threshold a request may ask for")

@@ -65,7 +65,7 @@ def wait_ready(url: str, proc: subprocess.Popen, path: str) -> None:
     end = time.monotonic() + 120
     while time.monotonic() < end:
         if proc.poll() is not None:
-            raise RuntimeError(proc.stdout.read())
+            raise RuntimeError(proc.stdout.read() if proc.stdout else f"exited with code {proc.returncode}")
         try:
             if httpx.get(url + path, timeout=1).status_code == 200:
                 return

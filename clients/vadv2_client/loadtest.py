@@ -99,8 +99,10 @@ def server_breakdown(before: dict, after: dict) -> dict[str, float]:
 async def _one(
     http: httpx.AsyncClient, url: str, payload, start: float, results: list, timeout: float
 ) -> None:
+    instance = None
     try:
         r = await http.post(url + "/plan", content=payload.content, headers=payload.headers, timeout=timeout)
+        instance = r.headers.get("x-vadv2-instance")
         kind = (
             "ok"
             if r.status_code == 200
@@ -112,7 +114,7 @@ async def _one(
         kind = "timeout"
     except httpx.TransportError:
         kind = "connection"
-    results.append((time.perf_counter() - start, kind))
+    results.append((time.perf_counter() - start, kind, instance))
 
 
 async def run_open(
@@ -154,13 +156,16 @@ async def run_closed(
 
 
 def summarize(results: list, wall: float, offered: float | None) -> dict:
-    lat = np.array([t for t, k in results if k == "ok"]) * 1000
+    lat = np.array([t for t, k, _ in results if k == "ok"]) * 1000
     errors: dict[str, int] = {}
-    for _, k in results:
+    instances: dict[str, int] = {}  # answers per serving process (x-vadv2-instance), to see the spread
+    for _, k, inst in results:
         if k != "ok":
             errors[k] = errors.get(k, 0) + 1
+        if inst is not None:
+            instances[inst] = instances.get(inst, 0) + 1
     out = {"requests": len(results), "ok": int(len(lat)), "errors": errors, "wall_s": wall,
-           "throughput_rps": len(lat) / wall if wall > 0 else 0.0, "offered_rps": offered}  # fmt: skip
+           "throughput_rps": len(lat) / wall if wall > 0 else 0.0, "offered_rps": offered, "instances": instances}  # fmt: skip
     if len(lat):
         out.update({f"p{p:g}_ms": float(np.percentile(lat, p)) for p in PERCENTILES})
         out["max_ms"] = float(lat.max())
@@ -246,7 +251,7 @@ def main(argv: list[str] | None = None) -> int:
         points.append(point)
         pct = " ".join(f"p{q:g}={point.get(f'p{q:g}_ms', float('nan')):.1f}" for q in PERCENTILES)
         print(f"{args.mode} {level:g}: {point['throughput_rps']:.1f} req/s ok, {pct} max={point.get('max_ms', float('nan')):.1f} ms, "
-              f"errors {point['errors']}, server {json.dumps({k: round(v, 2) for k, v in point['server'].items()})}")  # fmt: skip
+              f"errors {point['errors']}, instances {point['instances']}, server {json.dumps({k: round(v, 2) for k, v in point['server'].items()})}")  # fmt: skip
     report = {
         "url": args.url,
         "mode": args.mode,

@@ -67,7 +67,7 @@ def run_episode(scene: str, seed: int, config: VADv2Config, duration: float) -> 
         samples["frame_index"].append(s)
         samples["ego_state"].append(states[s])
         samples["navi"].append(0)  # follow_lane: highway and merge routes have no turns
-        samples["trajectory"].append(hw._to_ego(fut_world, pose.position, pose.heading).astype(np.float32))
+        samples["trajectory"].append(hw.to_ego(fut_world, pose.position, pose.heading).astype(np.float32))
         others = [a for a in agents[s] if a != ego_id]
         for key, value in hw.agent_arrays(pose, others, snaps[s], snaps[s + 1 : s + t + 1]).items():
             samples[key].append(value)

@@ -95,7 +95,7 @@ def install_expert(env: gym.Env, rng: np.random.Generator, cls: type[IDMVehicle]
     return expert
 
 
-def _to_ego(points: np.ndarray, origin: np.ndarray, heading: float) -> np.ndarray:
+def to_ego(points: np.ndarray, origin: np.ndarray, heading: float) -> np.ndarray:
     """World points (..., 2) -> ego frame (x forward, y left) of a pose (origin, heading)."""
     c, s = np.cos(heading), np.sin(heading)
     d = points - origin
@@ -168,7 +168,7 @@ def map_polylines(env: gym.Env, points: int) -> tuple[np.ndarray, np.ndarray, np
                 lines.append((1, lateral))
         for cls, lateral in lines:
             world = np.array([lane.position(si, lateral) for si in s])
-            local = _to_ego(world, np.asarray(ego.position), float(ego.heading))
+            local = to_ego(world, np.asarray(ego.position), float(ego.heading))
             keep = (local[:, 0] > -MAP_BEHIND - 1) & (local[:, 0] < MAP_AHEAD + 1) & (np.abs(local[:, 1]) < 30)
             if keep.sum() < 2:
                 continue
@@ -202,15 +202,15 @@ def agent_arrays(
     origin, heading = ego_pose.position, ego_pose.heading
     for i, vid in enumerate(agent_ids[:MAX_AGENTS]):
         a = now[vid]
-        pos = _to_ego(a.position, origin, heading)
+        pos = to_ego(a.position, origin, heading)
         rel_heading = -(a.heading - heading)
         vel_world = a.speed * np.array([np.cos(a.heading), np.sin(a.heading)])
-        vel = _to_ego(vel_world, np.zeros(2), heading)
+        vel = to_ego(vel_world, np.zeros(2), heading)
         out["agent_boxes"][i] = [pos[0], pos[1], a.length, a.width, np.cos(rel_heading), np.sin(rel_heading)]
         out["agent_velocity"][i] = vel
         out["agent_valid"][i] = True
         for k, snap in enumerate(future):
             if vid in snap:
-                out["agent_future"][i, k] = _to_ego(snap[vid].position, origin, heading) - pos
+                out["agent_future"][i, k] = to_ego(snap[vid].position, origin, heading) - pos
                 out["agent_future_valid"][i, k] = True
     return out

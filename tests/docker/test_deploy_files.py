@@ -24,7 +24,8 @@ def test_dockerfile_copies_existing_paths_and_runs_the_console_script():
     text = (DOCKER / "Dockerfile").read_text()
     for src in re.findall(r"^COPY (\S+(?: \S+)*) \S+$", text, flags=re.M):
         for path in src.split():
-            assert (ROOT / path).exists(), path
+            if not path.startswith("--"):  # --chown and friends are flags, not sources
+                assert (ROOT / path).exists(), path
     scripts = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
     runtime = stages(text)["runtime"]
     entry = json.loads(re.search(r"^ENTRYPOINT (.+)$", runtime, flags=re.M).group(1))
@@ -77,3 +78,30 @@ def test_kubernetes_manifest_probes_our_endpoints():
     container = docs[0]["spec"]["template"]["spec"]["containers"][0]
     assert container["readinessProbe"]["httpGet"]["path"] == "/readyz"
     assert container["livenessProbe"]["httpGet"]["path"] == "/healthz"
+
+
+def test_rayservice_runs_our_serve_application_from_the_ray_image():
+    doc = yaml.safe_load((DOCKER / "k8s" / "rayservice.yaml").read_text())
+    assert doc["kind"] == "RayService"
+    app = yaml.safe_load(doc["spec"]["serveConfigV2"])["applications"][0]
+    module, attr = app["import_path"].split(":")
+    import importlib
+
+    from vadv2.service.ray_serve import deployment_options
+
+    builder = getattr(importlib.import_module(module), attr)
+    assert callable(builder)
+    options, env = deployment_options(app["args"])  # the manifest's arguments are accepted as they are
+    assert options["autoscaling_config"]["max_replicas"] == app["args"]["max_replicas"]
+    text = (DOCKER / "Dockerfile").read_text()
+    ray_stage = stages(text)["ray"]
+    version = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["optional-dependencies"]["ray"][
+        0
+    ]
+    assert doc["spec"]["rayClusterConfig"]["rayVersion"] in version  # one Ray version everywhere
+    assert f"rayproject/ray:{doc['spec']['rayClusterConfig']['rayVersion']}" in text
+    assert '".[ray]"' in ray_stage
+    images = {c["image"] for group in [doc["spec"]["rayClusterConfig"]["headGroupSpec"],
+                                       *doc["spec"]["rayClusterConfig"]["workerGroupSpecs"]]
+              for c in group["template"]["spec"]["containers"]}  # fmt: skip
+    assert images == {"vadv2-serve-ray:latest"}

@@ -1,11 +1,11 @@
 import json
-import math
 
 import numpy as np
 import pytest
 
 from vadv2.models import closed_loop as cl
 from vadv2.models.config import VADv2Config
+from vadv2.models.data.highway import to_ego
 from vadv2.models.evaluate import main as evaluate
 
 
@@ -20,18 +20,12 @@ def _ego_on_empty_road(speed: float):
     return env, ego
 
 
-def _to_ego_frame(world: np.ndarray, position: np.ndarray, heading: float) -> np.ndarray:
-    c, s = math.cos(heading), math.sin(heading)
-    d = world - position
-    return np.stack([d[:, 0] * c + d[:, 1] * s, -(-d[:, 0] * s + d[:, 1] * c)], -1)
-
-
 def test_plan_to_world_inverts_the_ego_frame():
     traj = np.array([[10.0, 1.0], [20.0, 3.0]], np.float32)  # forward and to the left
     pos, heading = np.array([100.0, 8.0]), 0.3
     plan = cl.plan_to_world(traj, pos, heading, 0.5)
     assert plan[:, 0].tolist() == [0.0, 0.5, 1.0]
-    np.testing.assert_allclose(_to_ego_frame(plan[1:, 1:], pos, heading), traj, atol=1e-5)
+    np.testing.assert_allclose(to_ego(plan[1:, 1:], pos, heading), traj, atol=1e-5)
     # Left in the ego frame is -y in highway-env's world frame when heading along +x.
     assert cl.plan_to_world(traj, pos, 0.0, 0.5)[1, 2] < pos[1]
 
@@ -48,9 +42,7 @@ def test_controller_tracks_a_replanned_lane_change_and_the_plan_speed():
     for _ in range(24):  # 12 s, replanned every 0.5 s from the current pose, as the loop does
         xs = ego.position[0] + 20.0 * 0.5 * np.arange(1, 7)  # the plan asks for 20 m/s
         world = np.stack([xs, lane_change(xs)], -1)
-        ego.follow(
-            cl.plan_to_world(_to_ego_frame(world, ego.position, ego.heading), ego.position, ego.heading, 0.5)
-        )
+        ego.follow(cl.plan_to_world(to_ego(world, ego.position, ego.heading), ego.position, ego.heading, 0.5))
         env.unwrapped.enable_auto_render = False
         env.step(None)
         errors.append(ego.position[1] - lane_change(ego.position[0]))
