@@ -506,7 +506,8 @@ def markdown(report: dict) -> str:
     lines = ["| policy | episodes | " + " | ".join(label for _, label, _ in ROWS) + " |",
              "| --- | --- |" + " --- |" * len(ROWS)]  # fmt: skip
     for name, m in pols.items():
-        lines.append(f"| {name} | {m['episodes']} | " + " | ".join(fmt(m[k], f) for k, _, f in ROWS) + " |")
+        label = f"{name} (threshold {report['threshold']:g})" if name == "vadv2-switch" else name
+        lines.append(f"| {label} | {m['episodes']} | " + " | ".join(fmt(m[k], f) for k, _, f in ROWS) + " |")
     if report.get("threshold_study"):
         lines += ["", "Threshold study (vadv2-switch):", "",
                   "| threshold | collision rate | fallback rate | progress (m) | DS |", "| --- | --- | --- | --- | --- |"]  # fmt: skip

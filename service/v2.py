@@ -206,7 +206,7 @@ def _jobs(info, settings, tensors: dict[str, np.ndarray], request_id, arrival: f
         jobs.append(PlanJob(
             request_id=f"{request_id or 'v2'}[{i}]", navi=parse_navi(info, tensors["navi"][i].astype(np.float32)), ego_state=ego,
             candidates=c, scene=scene, images=None, top_k=1, threshold=settings.confidence_threshold,
-            return_distribution=False, arrival=arrival, deadline=arrival + settings.deadline_ms / 1000.0,
+            return_distribution=False, rule_filter=False, arrival=arrival, deadline=arrival + settings.deadline_ms / 1000.0,
         ))  # fmt: skip
     return jobs
 

@@ -68,6 +68,17 @@ def test_two_replicas_serve_plans_and_share_the_load(tiny_model_dir, tmp_path, m
         # Both replicas answered, neither only a token share.
         assert len(point["instances"]) == 2, point["instances"]
         assert min(point["instances"].values()) >= 0.2 * point["ok"], point["instances"]
+
+        # Backpressure: one replica holding one request with a one-slot Ray queue, loaded far
+        # beyond what it serves, refuses the excess with 503 (Ray) or 429 (ours), never hangs.
+        serve.delete("vadv2")
+        app = app_builder({"num_replicas": 1, "num_cpus": 0.5, "threads": 1, "model_dir": str(tiny_model_dir),
+                           "max_ongoing_requests": 1, "max_queued_requests": 1})  # fmt: skip
+        serve.run(app, name="vadv2", route_prefix="/")
+        assert loadtest(["--url", url, "--mode", "open", "--rate", "300", "--duration", "2", "--payload", "images",
+                         "--out", str(out)]) == 0  # fmt: skip
+        point = json.loads(out.read_text())["points"][0]
+        assert point["ok"] > 0 and set(point["errors"]) <= {"503", "429"} and point["errors"], point
     finally:
         serve.shutdown()
         ray.shutdown()
