@@ -29,7 +29,7 @@ import math
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -575,7 +575,14 @@ def run(args) -> int:
         from vadv2.service.settings import default_model_dir
 
         planner = f"dir:{args.model_dir or default_model_dir()}"
-    config = _model_config(args)
+    if not 0 <= args.gif_episode < args.episodes:
+        print(f"vadv2-eval: error: --gif-episode must be below --episodes ({args.episodes})", file=sys.stderr)
+        return 2
+    try:
+        config = _model_config(args)
+    except (ValueError, OSError) as exc:  # a bad model directory, or no server at --url
+        print(f"vadv2-eval: error: {exc}", file=sys.stderr)
+        return 2
     threshold = args.threshold
     if threshold is None:
         from vadv2.service.settings import Settings
@@ -585,9 +592,8 @@ def run(args) -> int:
     base = SEED_BASE[args.split] if args.seed is None else args.seed
     scenes = args.env.split(",")
     seeds = [(scenes[i % len(scenes)], base + i) for i in range(args.episodes)]
-    runs = [
-        (p, threshold) for p in dict.fromkeys(["expert", *policies])
-    ]  # the expert is every route's reference
+    named = list(dict.fromkeys(["expert", *policies]))  # the expert is every route's reference
+    runs = [(p, threshold) for p in named]
     runs += [("vadv2-switch", t) for t in thresholds if t != threshold or "vadv2-switch" not in policies]
     jobs = [(p, t, scene, seed, settings, config.to_dict()) for p, t in runs for scene, seed in seeds]
     log.info("%d episodes (%d seeds x %d runs) on %d workers", len(jobs), len(seeds), len(runs), args.workers)
@@ -614,7 +620,7 @@ def run(args) -> int:
         "split": args.split, "seed_base": base, "episodes_per_policy": args.episodes, "scenes": scenes,
         "env_config": env_config, "duration_s": args.duration, "planner": planner, "baseline": args.baseline,
         "threshold": threshold, "wall_s": round(time.time() - start, 1),
-        "policies": {p: summarize(by_run[(p, threshold)], reference) for p, _ in runs[: len(dict.fromkeys(["expert", *policies]))]},
+        "policies": {p: summarize(by_run[(p, threshold)], reference) for p in named},
     }  # fmt: skip
     if thresholds:
         study = sorted(set(thresholds) | ({threshold} if "vadv2-switch" in policies else set()))
@@ -640,8 +646,7 @@ def run(args) -> int:
 
 
 def settings_for_gif(settings: LoopSettings) -> LoopSettings:
-    return LoopSettings(settings.duration, {**settings.env_config, **GIF_VIEW}, settings.planner, settings.baseline,
-                        settings.threads)  # fmt: skip
+    return replace(settings, env_config={**settings.env_config, **GIF_VIEW})
 
 
 def _model_config(args) -> VADv2Config:
@@ -649,8 +654,11 @@ def _model_config(args) -> VADv2Config:
     if args.url:
         from vadv2_client import PlannerClient
 
-        with PlannerClient(args.url) as client:
-            return VADv2Config.from_dict(client.model_info()["config"])
+        try:
+            with PlannerClient(args.url) as client:
+                return VADv2Config.from_dict(client.model_info()["config"])
+        except Exception as exc:  # the network boundary: refused, timed out, not a vadv2-serve
+            raise ValueError(f"{args.url}: {exc}") from None
     from vadv2.service.engine import load_manifest
     from vadv2.service.settings import default_model_dir
 

@@ -116,3 +116,7 @@ def test_bad_arguments_fail_with_one_line(tiny_model_dir, capsys):
     assert "unknown policies ['teleport']" in capsys.readouterr().err
     assert evaluate(["closed-loop", "--model-dir", str(tiny_model_dir), "--env-config", "[1]"]) == 2
     assert "--env-config" in capsys.readouterr().err
+    assert evaluate(["closed-loop", "--model-dir", str(tiny_model_dir.parent / "missing")]) == 2
+    assert "cannot read manifest" in capsys.readouterr().err
+    assert evaluate(["closed-loop", "--url", "http://127.0.0.1:9", "--episodes", "1"]) == 2
+    assert "http://127.0.0.1:9" in capsys.readouterr().err
