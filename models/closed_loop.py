@@ -23,6 +23,7 @@ the episode at a crash); driving score DS = RC x IS.
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import math
@@ -79,7 +80,6 @@ class ServicePlanner:
         from vadv2_client import PlannerClient
 
         self.client = PlannerClient(url, timeout=30.0)
-        self.client.model_info()  # fail now, with the server's own error, if it is not there
 
     def plan(self, images, ego_state, navi, threshold: float, rule_filter: bool) -> Proposal:
         start = time.perf_counter()
@@ -188,8 +188,10 @@ def pursue(
     }
 
 
+@functools.cache
 def _loop_ego_class():
-    """LoopEgo subclasses highway-env's IDMVehicle, imported only where the simulator runs."""
+    """LoopEgo subclasses highway-env's IDMVehicle, imported only where the simulator runs; the
+    class is built once per process, not once per episode."""
     from highway_env.vehicle.behavior import IDMVehicle
     from highway_env.vehicle.kinematics import Vehicle
 
