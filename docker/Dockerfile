@@ -3,9 +3,13 @@
 #   docker build -f docker/Dockerfile --target runtime -t vadv2-serve .
 #   docker build -f docker/Dockerfile --target trainer -t vadv2-train .
 #   docker build -f docker/Dockerfile --target ray -t vadv2-serve-ray .    # KubeRay (k8s/rayservice.yaml)
+# BASE_IMAGE (runtime, trainer) and RAY_IMAGE (ray) name other base images, e.g. one made locally
+# where no registry can be reached: docker/test-image.sh builds all three that way and runs them.
+ARG BASE_IMAGE=python:3.11-slim
+ARG RAY_IMAGE=rayproject/ray:2.61.0-py311-cpu
 
 # ---- runtime: the service, no torch -------------------------------------------------------
-FROM python:3.11-slim AS runtime
+FROM ${BASE_IMAGE} AS runtime
 ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 \
     VADV2_HOST=0.0.0.0 VADV2_PORT=8000
 WORKDIR /app
@@ -25,7 +29,7 @@ HEALTHCHECK --interval=10s --timeout=3s --start-period=20s --retries=3 \
 ENTRYPOINT ["vadv2-serve"]
 
 # ---- trainer: data generation, training and export, with torch (CPU wheel) ----------------
-FROM python:3.11-slim AS trainer
+FROM ${BASE_IMAGE} AS trainer
 ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 SDL_VIDEODRIVER=offscreen
 WORKDIR /app
 COPY pyproject.toml README.md ./
@@ -40,7 +44,7 @@ ENTRYPOINT ["vadv2-train"]
 
 # ---- ray: Ray's own image plus our package, for KubeRay (docker/k8s/rayservice.yaml) ----------
 # Ray's image runs as its non-root user "ray"; KubeRay starts the Ray processes, so no entry point.
-FROM rayproject/ray:2.61.0-py311-cpu AS ray
+FROM ${RAY_IMAGE} AS ray
 WORKDIR /home/ray/vadv2
 COPY --chown=ray pyproject.toml README.md ./
 COPY --chown=ray models ./models
