@@ -1,9 +1,10 @@
+# ruff: noqa: T201  (a command-line check: printing its findings is its job)
 """HTTP checks for docker/test-image.sh, standard library only (runs on the host's python3).
 
-    python3 docker/test_image_probe.py ready URL TIMEOUT_S     wait for 200 on URL, print seconds
-    python3 docker/test_image_probe.py plan BASE_URL           one scene plan, one image (PNG) plan, one bad request
-    python3 docker/test_image_probe.py traffic BASE_URL SECONDS   mixed load for the metrics
-    python3 docker/test_image_probe.py queries DASHBOARD PROM_URL   every dashboard query, fail on no series
+python3 docker/test_image_probe.py ready URL TIMEOUT_S     wait for 200 on URL, print seconds
+python3 docker/test_image_probe.py plan BASE_URL           one scene plan, one image (PNG) plan, one bad request
+python3 docker/test_image_probe.py traffic BASE_URL SECONDS   mixed load for the metrics
+python3 docker/test_image_probe.py queries DASHBOARD PROM_URL   every dashboard query, fail on no series
 """
 
 from __future__ import annotations
@@ -57,7 +58,12 @@ def png(pixels: bytes, width: int, height: int) -> bytes:
         return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
 
     ihdr = struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0)
-    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(rows)) + chunk(b"IEND", b"")
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", ihdr)
+        + chunk(b"IDAT", zlib.compress(rows))
+        + chunk(b"IEND", b"")
+    )
 
 
 class Requests:
@@ -69,7 +75,10 @@ class Requests:
         self.rng = random.Random(0)
 
     def common(self) -> dict:
-        return {"navi": self.model["navi_classes"][0], "ego_state": {f: 0.0 for f in self.model["ego_state_fields"]}}
+        return {
+            "navi": self.model["navi_classes"][0],
+            "ego_state": {f: 0.0 for f in self.model["ego_state_fields"]},
+        }
 
     def scene(self, **extra) -> dict:
         """Encoded scene: per group (M, D) float32 tokens as little-endian base64."""
@@ -115,7 +124,13 @@ def traffic(base: str, seconds: float) -> None:
     container runs with VADV2_THRESHOLD_MAX=1), some with a deadline nobody can meet (rejections)
     and some invalid (4xx), so every dashboard panel has data."""
     r = Requests(base)
-    bodies = [r.scene(), r.images(), r.scene(confidence_threshold=1.0), r.scene(deadline_ms=0.001), {"navi": 1}]
+    bodies = [
+        r.scene(),
+        r.images(),
+        r.scene(confidence_threshold=1.0),
+        r.scene(deadline_ms=0.001),
+        {"navi": 1},
+    ]
     counts: dict[int, int] = {}
     lock = threading.Lock()
     end = time.monotonic() + seconds
@@ -139,7 +154,9 @@ def traffic(base: str, seconds: float) -> None:
 
 
 def queries(dashboard: str, prom: str) -> None:
-    exprs = [(p["title"], t["expr"]) for p in json.load(open(dashboard))["panels"] for t in p.get("targets", [])]
+    with open(dashboard) as f:
+        panels = json.load(f)["panels"]
+    exprs = [(p["title"], t["expr"]) for p in panels for t in p.get("targets", [])]
     empty = []
     for title, expr in exprs:
         url = f"{prom}/api/v1/query?" + urllib.parse.urlencode({"query": expr})

@@ -1,9 +1,15 @@
-"""No Docker engine runs here, so check what can be checked honestly: the Dockerfile's paths,
-entry point and install line, and that the compose, Prometheus, Grafana and Kubernetes files
-parse and point at the service's real routes and metrics."""
+"""What can be checked without a container engine: the Dockerfile's paths, base images, entry
+point and install line, that the compose, Prometheus, Grafana and Kubernetes files parse and point
+at the service's real routes and metrics, and that docker/test-image.sh (which builds and runs the
+images with podman, where it can) skips with one line where it cannot."""
 
+import importlib.util
+import io
 import json
+import os
 import re
+import shutil
+import subprocess
 from pathlib import Path
 
 import tomllib
@@ -18,6 +24,62 @@ DOCKER = ROOT / "docker"
 def stages(text: str) -> dict[str, str]:
     parts = re.split(r"^FROM .* AS (\w+)$", text, flags=re.M)
     return dict(zip(parts[1::2], parts[2::2], strict=True))
+
+
+def test_base_images_are_build_arguments_defaulting_to_the_public_ones():
+    text = (DOCKER / "Dockerfile").read_text()
+    head = text[: text.index("\nFROM ")]  # an ARG used in FROM must come before the first FROM
+    args = dict(re.findall(r"^ARG (\w+)=(\S+)$", head, flags=re.M))
+    assert args["BASE_IMAGE"] == "python:3.11-slim"
+    assert args["RAY_IMAGE"].startswith("rayproject/ray:")
+    froms = dict((stage, image) for image, stage in re.findall(r"^FROM (\S+) AS (\w+)$", text, flags=re.M))
+    assert froms == {"runtime": "${BASE_IMAGE}", "trainer": "${BASE_IMAGE}", "ray": "${RAY_IMAGE}"}
+
+
+def test_dockerignore_keeps_the_venv_out_but_not_what_the_images_copy():
+    ignored = {
+        line.strip() for line in (DOCKER / "Dockerfile.dockerignore").read_text().splitlines()
+        if line.strip() and not line.startswith("#")
+    }  # fmt: skip
+    assert {".venv", "data", "runs"} <= ignored
+    copied = set()
+    for src in re.findall(r"^COPY (\S+(?: \S+)*) \S+$", (DOCKER / "Dockerfile").read_text(), flags=re.M):
+        copied |= {p for p in src.split() if not p.startswith("--")}
+    assert copied == {"pyproject.toml", "README.md", "models", "exporter", "service"}
+    assert not copied & ignored
+
+
+def test_image_script_skips_with_one_line_where_podman_is_missing(tmp_path):
+    script = DOCKER / "test-image.sh"
+    assert os.access(script, os.X_OK)
+    subprocess.run(["bash", "-n", str(script)], check=True)
+    bin_dir = tmp_path / "bin"  # a PATH with the shell's basics but no podman
+    bin_dir.mkdir()
+    for tool in ("dirname", "python3"):
+        if found := shutil.which(tool):
+            (bin_dir / tool).symlink_to(found)
+    out = subprocess.run([shutil.which("bash"), str(script)], capture_output=True, text=True, timeout=30,
+                         env={"PATH": str(bin_dir), "VADV2_TEST_WORK": str(tmp_path / "work")})  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.splitlines() == [
+        "test-image: skipped: podman is not installed (apt-get install podman runc mmdebstrap prometheus)"
+    ]
+    assert out.stderr == ""
+
+
+def test_image_probe_writes_pngs_the_service_decodes_and_reads_every_dashboard_query():
+    spec = importlib.util.spec_from_file_location("probe", DOCKER / "test_image_probe.py")
+    probe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(probe)
+    from PIL import Image
+
+    pixels = bytes(range(256)) * 3
+    image = Image.open(io.BytesIO(probe.png(pixels, 64, 12)))
+    assert image.mode == "L" and image.size == (64, 12) and image.tobytes() == pixels
+    text = (DOCKER / "test-image.sh").read_text()
+    assert "docker/grafana/dashboards/vadv2.json" in text and "promtool check config" in text
+    for target in ("runtime", "ray", "trainer"):
+        assert f"build {target} " in text
 
 
 def test_dockerfile_copies_existing_paths_and_runs_the_console_script():
