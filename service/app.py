@@ -4,7 +4,6 @@ warms it up, starts the batcher, and on shutdown drains queued requests before s
 from __future__ import annotations
 
 import asyncio
-import json
 import logging
 import os
 import socket
@@ -17,66 +16,43 @@ import numpy as np
 from fastapi import Depends, FastAPI, Query, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
-from fastapi.responses import JSONResponse, Response
+from fastapi.responses import Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
-from pydantic import ValidationError
+from pydantic import TypeAdapter
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import ClientDisconnect
 
 from .batcher import Batcher, DeadlineExceeded, Overloaded, Pending
+from .decoding import SAFETENSORS, Decoder, decode_plan_body, read_body, unless_disconnected
 from .engine import Engine
+from .errors import ServiceError, error_response
 from .metrics import Metrics
-from .pipeline import InputError, decode, encode
+from .pipeline import InputError, encode
 from .protocol import (
-    ErrorBody,
     ErrorEnvelope,
     GroupSpec,
     Health,
     ModelSummary,
+    PlanBody,
     PlanRequest,
     PlanResponse,
     V2InferRequest,
+    served_schema,
 )
 from .settings import Settings
-from .tensors import TensorError, read_safetensors
 from .v2 import build_router
 
 log = logging.getLogger("vadv2.service")
 
-SAFETENSORS = "application/x-safetensors"
 UNINSTRUMENTED = {"/metrics", "/healthz", "/readyz", "/v2/health/live", "/v2/health/ready"}
+# Not an HTTP status a client sees: the client has gone. The disconnect handler answers with it so
+# Instrument counts the request as a disconnect, not under any status class.
+CLIENT_GONE = 499
 ERRORS = {code: {"model": ErrorEnvelope, "description": text} for code, text in {
     400: "malformed body", 404: "unknown model", 413: "body too large", 415: "unsupported content type",
-    422: "invalid field", 429: "queue full (Retry-After)", 500: "internal error", 503: "not ready (Retry-After)",
+    405: "method not allowed", 422: "invalid field", 429: "queue full (Retry-After)", 500: "internal error", 503: "not ready (Retry-After)",
     504: "deadline exceeded before the request ran",
 }.items()}  # fmt: skip
-
-
-class ServiceError(Exception):
-    def __init__(
-        self,
-        status: int,
-        type_: str,
-        message: str,
-        field: str | None = None,
-        retry_after: float | None = None,
-    ):
-        super().__init__(message)
-        self.status, self.type, self.message, self.field, self.retry_after = (
-            status,
-            type_,
-            message,
-            field,
-            retry_after,
-        )
-
-
-def error_response(
-    status: int, type_: str, message: str, field=None, request_id=None, retry_after=None
-) -> JSONResponse:
-    body = ErrorEnvelope(
-        error=ErrorBody(code=status, type=type_, message=message, field=field, request_id=request_id)
-    )
-    headers = {"Retry-After": str(max(1, round(retry_after)))} if retry_after is not None else None
-    return JSONResponse(body.model_dump(), status_code=status, headers=headers)
 
 
 class State:
@@ -86,6 +62,7 @@ class State:
         self.settings = settings
         self.metrics = Metrics()
         self.engine: Engine | None = None
+        self.decoder: Decoder | None = None
         self.batcher: Batcher | None = None
         self.ready = False
         self.startup_seconds = 0.0
@@ -121,6 +98,9 @@ class State:
     def on_expired(self, _: Pending) -> None:
         self.metrics.rejections.labels("deadline").inc()
 
+    def on_dropped(self, _: Pending) -> None:
+        self.metrics.rejections.labels("client_gone").inc()
+
 
 INSTANCE_HEADER = b"x-vadv2-instance"
 
@@ -134,6 +114,15 @@ class Instrument:
     def __init__(self, app, state: State):
         self.app, self.state = app, state
         self.instance = f"{socket.gethostname()}-{os.getpid()}".encode()
+        self.plain_paths: set[str] | None = None  # routes FastAPI does not mark in the scope (/docs, ...)
+
+    def route_label(self, scope) -> str:
+        route = scope.get("route")
+        if route is not None:
+            return route.path
+        if self.plain_paths is None:
+            self.plain_paths = {r.path for r in scope["app"].routes if "{" not in r.path}
+        return scope["path"] if scope["path"] in self.plain_paths else "unmatched"
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
@@ -161,30 +150,39 @@ class Instrument:
         try:
             await self.app(scope, receive, send_status)
         finally:
-            if scope["path"] not in UNINSTRUMENTED:
-                route = scope.get("route")
-                path = route.path if route is not None else "unmatched"
-                self.state.metrics.request_duration.labels(path, f"{status // 100}xx").observe(
-                    time.perf_counter() - start
-                )
+            if scope["path"] not in UNINSTRUMENTED and status != CLIENT_GONE:
+                self.state.metrics.request_duration.labels(
+                    self.route_label(scope), f"{status // 100}xx"
+                ).observe(time.perf_counter() - start)
 
 
-def _document_bodies(app: FastAPI, models: list) -> None:
+def _document_bodies(app: FastAPI, state: State) -> None:
     """/plan and /v2 infer read their bodies by hand (JSON or binary), so FastAPI does not see
-    their request models; put them in the OpenAPI components their requestBody entries point at."""
+    their request models; put them in the OpenAPI components their requestBody entries point at,
+    with the served model's dimensions written in (so the document is only cached once the model
+    is loaded)."""
 
     def openapi() -> dict:
-        if app.openapi_schema is None:
-            schema = get_openapi(
-                title=app.title, version=app.version, description=app.description, routes=app.routes
-            )
-            components = schema.setdefault("components", {}).setdefault("schemas", {})
-            for model in models:
-                js = model.model_json_schema(ref_template="#/components/schemas/{model}")
-                components.update(js.pop("$defs", {}))
-                components[model.__name__] = js
-            app.openapi_schema = schema
-        return app.openapi_schema
+        if app.openapi_schema is not None:
+            return app.openapi_schema
+        schema = get_openapi(
+            title=app.title, version=app.version, description=app.description, routes=app.routes
+        )
+        components = schema.setdefault("components", {}).setdefault("schemas", {})
+        for name, adapter in (("PlanBody", TypeAdapter(PlanBody)), ("PlanRequest", TypeAdapter(PlanRequest)),
+                              ("V2InferRequest", TypeAdapter(V2InferRequest))):  # fmt: skip
+            js = adapter.json_schema(ref_template="#/components/schemas/{model}")
+            components.update(js.pop("$defs", {}))
+            components[name] = js
+        if state.engine is None:
+            return schema
+        info, settings = state.engine.info, state.settings
+        served_schema(components, groups=info.groups, d_model=info.d_model, navi_classes=list(info.spec.navi_classes),
+                      ego_fields=list(info.spec.ego_state_fields), image_shape=tuple(info.spec.image_shape),
+                      num_waypoints=info.vocabulary.shape[1], max_candidates=settings.max_candidates,
+                      max_top_k=settings.max_top_k, threshold_range=(settings.threshold_min, settings.threshold_max))  # fmt: skip
+        app.openapi_schema = schema
+        return schema
 
     app.openapi = openapi
 
@@ -196,20 +194,26 @@ def get_state(request: Request) -> State:
 StateDep = Annotated[State, Depends(get_state)]
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
+def create_app(settings: Settings | None = None, engine: Engine | None = None) -> FastAPI:
+    """`engine`: one already loaded (the CLI loads it first, to report a bad model directory in
+    one line); without it the lifespan loads settings.model_dir."""
     settings = settings or Settings()
     state = State(settings)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         start = time.perf_counter()
-        state.engine = Engine(settings.model_dir, settings.intra_op_threads, settings.planner_variant)
+        state.engine = engine or Engine(
+            settings.model_dir, settings.intra_op_threads, settings.planner_variant
+        )
         warm = state.engine.warm_up(settings.warmup_runs)
         info = state.engine.info
         state.metrics.model_info.info({"name": info.name, "version": info.version, "checksum": info.checksum})
         state.batcher = Batcher(state.engine, settings.max_batch_size, settings.max_queue_delay_ms, settings.max_queue_size,
-                                on_batch=state.on_batch, on_expired=state.on_expired)  # fmt: skip
+                                on_batch=state.on_batch, on_expired=state.on_expired, on_dropped=state.on_dropped)  # fmt: skip
         state.batcher.start()
+        state.decoder = Decoder(info, settings)
+        await asyncio.to_thread(state.decoder.warm_up)
         state.startup_seconds = time.perf_counter() - start
         state.ready = True
         log.info("serving %s v%s from %s (warm-up %.2f s, ready in %.2f s)", info.name, info.version, settings.model_dir,
@@ -217,6 +221,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         yield
         state.ready = False
         await asyncio.to_thread(state.batcher.drain, 30.0)
+        await asyncio.to_thread(state.decoder.close)
 
     app = FastAPI(title="vadv2-serve", version="0.1.0", lifespan=lifespan, responses=ERRORS,
                   description="VADv2 probabilistic planning over onnxruntime. Frames: ego, x forward, y left, metres, seconds.")  # fmt: skip
@@ -242,6 +247,24 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             request.headers.get("x-request-id"),
         )
 
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(request: Request, exc: StarletteHTTPException):
+        # The router's own 404 (no such route) and 405 (no such method), in the one envelope.
+        type_ = {404: "not_found", 405: "method_not_allowed"}.get(exc.status_code, "http_error")
+        response = error_response(exc.status_code, type_, f"{request.method} {request.url.path}: {exc.detail}",
+                                  None, request.headers.get("x-request-id"))  # fmt: skip
+        response.headers.update(exc.headers or {})  # Allow, for a 405
+        return response
+
+    @app.exception_handler(ClientDisconnect)
+    async def _client_gone(request: Request, exc: ClientDisconnect):
+        # Not an error of ours: an info line without traceback and a counter of its own. The
+        # response is never delivered (the connection is gone).
+        route = request.scope.get("route")
+        state.metrics.client_disconnects.labels(route.path if route is not None else "unmatched").inc()
+        log.info("client disconnected", extra={"request_id": request.headers.get("x-request-id"), "path": request.url.path})  # fmt: skip
+        return Response(status_code=CLIENT_GONE)
+
     @app.exception_handler(Exception)
     async def _internal_error(request: Request, exc: Exception):
         # The id joins the client's error to the traceback in our log.
@@ -251,60 +274,24 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             500, "internal_error", "internal error; the traceback is in the server log", None, request_id
         )
 
-    async def read_plan_request(request: Request) -> tuple[PlanRequest, dict[str, np.ndarray]]:
-        body = await request.body()
-        if len(body) > settings.max_body_bytes:
-            raise ServiceError(
-                413,
-                "payload_too_large",
-                f"body of {len(body)} bytes exceeds the limit of {settings.max_body_bytes}",
-            )
-        ctype = request.headers.get("content-type", "application/json").split(";")[0].strip()
-        try:
-            if ctype == "application/json":
-                try:
-                    payload = json.loads(body)
-                except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-                    raise ServiceError(400, "bad_request", f"body is not valid JSON ({exc})") from None
-                return PlanRequest.model_validate(payload), {}
-            if ctype == SAFETENSORS:
-                tensors, metadata = read_safetensors(body, max_elements=settings.max_body_bytes)
-                fields = {}
-                for key, text in metadata.items():
-                    try:
-                        fields[key] = json.loads(text)
-                    except json.JSONDecodeError:
-                        fields[key] = text  # plain strings (navi="follow_lane", request_id) need no quoting
-                fields.setdefault("navi", 0 if "navi" in tensors else None)
-                fields.setdefault("ego_state", [])
-                return PlanRequest.model_validate(fields), tensors
-        except TensorError as exc:
-            raise ServiceError(422, "validation_error", str(exc), exc.field) from None
-        except ValidationError as exc:
-            first = exc.errors()[0]
-            loc = ".".join(str(p) for p in first["loc"])
-            raise ServiceError(422, "validation_error", f"{loc}: {first['msg']}", loc or None) from None
-        raise ServiceError(
-            415, "unsupported_media_type", f"content-type {ctype!r}; send application/json or {SAFETENSORS}"
-        )
-
     @app.post("/plan", response_model=PlanResponse, response_model_exclude_none=True,
               openapi_extra={"requestBody": {"content": {
-                  "application/json": {"schema": {"$ref": "#/components/schemas/PlanRequest"}},
+                  "application/json": {"schema": {"$ref": "#/components/schemas/PlanBody"}},
                   SAFETENSORS: {"schema": {"type": "string", "format": "binary"},
-                                "description": "safetensors: tensors named as the JSON fields (or <group>_tokens/_mask); "
-                                               "other fields as JSON strings in __metadata__"}},
+                                "description": "safetensors: tensors named as the JSON fields (or <group>_tokens/_mask), no "
+                                               "others; the PlanRequest fields as JSON strings in __metadata__"}},
                   "required": True}})  # fmt: skip
     async def plan(request: Request, st: StateDep) -> Response:
         """Plan from an encoded scene or from sensor images."""
         arrival = time.monotonic()
         if not st.ready:
             raise ServiceError(503, "not_ready", "model is loading or shutting down", retry_after=1)
-        req, tensors = await read_plan_request(request)
+        body = await read_body(request, st.settings.max_body_bytes)
+        ctype = request.headers.get("content-type", "application/json").split(";")[0].strip()
         try:
-            job = decode(req, tensors, st.engine.info, st.settings, arrival)
+            job = await unless_disconnected(request, st.decoder.run(decode_plan_body, body, ctype, arrival))
         except InputError as exc:
-            raise ServiceError(exc.status, "validation_error", str(exc), exc.field) from None
+            raise ServiceError.from_input(exc) from None
         wait = st.drain_estimate_s()
         # 1.2: margin for the estimate's own error; a refused request costs a retry, a late one a 504.
         if st.batcher.depth() and time.monotonic() + 1.2 * (wait + st.batch_seconds) > job.deadline:
@@ -324,8 +311,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             raise ServiceError(429, "overloaded", str(exc), retry_after=wait) from None
         st.metrics.queue_depth.set(st.batcher.depth())
         try:
-            row, started = await asyncio.wait_for(
-                future, timeout=max(job.deadline - time.monotonic(), 0) + 5.0
+            row, started = await unless_disconnected(
+                request, asyncio.wait_for(future, timeout=max(job.deadline - time.monotonic(), 0) + 5.0)
             )
         except (DeadlineExceeded, asyncio.TimeoutError) as exc:
             raise ServiceError(504, "deadline_exceeded", str(exc) or "deadline exceeded") from None
@@ -334,6 +321,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         if time.monotonic() > job.deadline:
             st.metrics.rejections.labels("deadline").inc()
             raise ServiceError(504, "deadline_exceeded", "the plan was computed after the request's deadline")
+        if (
+            not np.isfinite(row["probabilities"]).all()
+            or not np.isfinite(row["candidate_probabilities"]).all()
+        ):
+            raise ServiceError(
+                422, "validation_error", "the inputs drove the planner to non-finite scores", "scene"
+            )
         response = encode(job, row, st.engine.info, started)
         st.metrics.decisions.labels(response.decision.planner).inc()
         log.info("plan", extra={"request_id": job.request_id, "decision": response.decision.planner, "top1": response.confidence.top1,
@@ -372,8 +366,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             parity=m.get("parity", {}), vocabulary=info.vocabulary.tolist() if vocabulary else None,
         )  # fmt: skip
 
-    app.include_router(build_router(get_state, ServiceError))
-    _document_bodies(app, [PlanRequest, V2InferRequest])
+    app.include_router(build_router(get_state))
+    _document_bodies(app, state)
 
     @app.get("/metrics", include_in_schema=False)
     async def metrics(st: StateDep):

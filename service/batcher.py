@@ -3,7 +3,8 @@
 HTTP handlers `submit` a job and await its future; a full queue refuses at once (the handler
 answers 429 with Retry-After), so waiting is bounded by the queue size. The worker `collect`s a
 batch: the first job, then whatever compatible jobs arrive within max_queue_delay, up to
-max_batch_size; jobs past their deadline are taken out and answered 504 without being run.
+max_batch_size; jobs past their deadline are taken out and answered 504 without being run, and
+jobs whose client went away (the handler cancelled their future) are dropped without being run.
 """
 
 from __future__ import annotations
@@ -45,10 +46,12 @@ def collect(
     max_delay_s: float,
     now: Callable[[], float] = time.monotonic,
     block_s: float = 0.1,
+    on_dropped: Callable[[Pending], None] | None = None,
 ) -> tuple[list[Pending], list[Pending]]:
     """Take one batch from `carry` (jobs held back from the last batch) then the queue.
 
-    Returns (batch, expired). All jobs in a batch have the same number of candidates K, so their
+    Returns (batch, expired). Jobs whose future is already done (cancelled by a handler whose client
+    disconnected) are dropped; they are in neither list. All jobs in a batch have the same number of candidates K, so their
     outputs have one shape; a job with another K is held in `carry` for the next batch. Returns
     ([], []) if nothing arrives within `block_s`."""
     batch: list[Pending] = []
@@ -56,7 +59,11 @@ def collect(
     held: list[Pending] = []
 
     def take(p: Pending) -> None:
-        if p.job.deadline <= now():
+        # Read from this thread without the loop's lock: at worst a job cancelled this instant runs.
+        if p.future.done():
+            if on_dropped is not None:
+                on_dropped(p)
+        elif p.job.deadline <= now():
             expired.append(p)
         elif not batch or p.job.num_candidates == batch[0].job.num_candidates:
             batch.append(p)
@@ -88,7 +95,8 @@ def collect(
 class Batcher:
     def __init__(self, engine: Engine, max_batch_size: int, max_queue_delay_ms: float, max_queue_size: int,
                  on_batch: Callable[[list[Pending], float], None] | None = None,
-                 on_expired: Callable[[Pending], None] | None = None):  # fmt: skip
+                 on_expired: Callable[[Pending], None] | None = None,
+                 on_dropped: Callable[[Pending], None] | None = None):  # fmt: skip
         self.engine = engine
         self.max_batch_size = max_batch_size
         self.max_delay_s = max_queue_delay_ms / 1000.0
@@ -96,6 +104,7 @@ class Batcher:
         self.carry: deque = deque()
         self.on_batch = on_batch
         self.on_expired = on_expired
+        self.on_dropped = on_dropped
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="vadv2-batcher", daemon=True)
         self.in_flight = 0
@@ -137,7 +146,9 @@ class Batcher:
 
     def _run(self) -> None:
         while not self._stop.is_set():
-            batch, expired = collect(self.queue, self.carry, self.max_batch_size, self.max_delay_s)
+            batch, expired = collect(
+                self.queue, self.carry, self.max_batch_size, self.max_delay_s, on_dropped=self.on_dropped
+            )
             for p in expired:
                 if self.on_expired:
                     self.on_expired(p)

@@ -3,12 +3,76 @@
 from __future__ import annotations
 
 import argparse
+import asyncio
+import logging
+import signal
 import sys
 
 from pydantic import ValidationError
 
 from .logs import configure
 from .settings import Settings
+
+log = logging.getLogger("vadv2.service")
+
+
+def bounded_http(header_timeout_s: float, body_timeout_s: float) -> type[asyncio.Protocol]:
+    """uvicorn's httptools protocol with read deadlines. uvicorn bounds idle keep-alive connections
+    but not the time a client takes to send a request, so a client sending its headers a byte at a
+    time holds a connection (and a file descriptor) forever. This one closes a connection whose
+    headers are not complete header_timeout_s after the connection (or the request) began, or whose
+    body is not complete body_timeout_s after its headers; a handler still reading the body sees a
+    client disconnect."""
+    from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
+
+    class BoundedHttpToolsProtocol(HttpToolsProtocol):
+        _read_timer: asyncio.TimerHandle | None = None
+
+        def _arm(self, seconds: float) -> None:
+            self._disarm()
+            self._read_timer = self.loop.call_later(seconds, self._too_slow)
+
+        def _disarm(self) -> None:
+            if self._read_timer is not None:
+                self._read_timer.cancel()
+                self._read_timer = None
+
+        def _too_slow(self) -> None:
+            self._read_timer = None
+            if not self.transport.is_closing():
+                log.info(
+                    "closing a connection that was too slow to send its request",
+                    extra={"client": self.client},
+                )
+                self.transport.close()
+
+        def connection_made(self, transport) -> None:
+            super().connection_made(transport)
+            self._arm(header_timeout_s)
+
+        def connection_lost(self, exc) -> None:
+            self._disarm()
+            super().connection_lost(exc)
+
+        def on_message_begin(self) -> None:
+            super().on_message_begin()
+            self._arm(header_timeout_s)
+
+        def on_headers_complete(self) -> None:
+            super().on_headers_complete()
+            self._arm(body_timeout_s)
+
+        def on_message_complete(self) -> None:
+            super().on_message_complete()
+            self._disarm()
+
+    return BoundedHttpToolsProtocol
+
+
+def _drained(signum, frame) -> None:
+    """uvicorn drains on SIGTERM, then re-raises the signal so that its default action ends the
+    process (status 143). A drained shutdown is a clean exit: this handler takes that re-raised
+    signal, so main() returns 0."""
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -36,10 +100,20 @@ def main(argv: list[str] | None = None) -> int:
     import uvicorn
 
     from .app import create_app
+    from .engine import Engine, ModelDirError
 
+    # Loaded here, not in the lifespan: a bad model directory is one line and status 2, as a
+    # missing one is, instead of a traceback in uvicorn's lifespan log.
+    try:
+        engine = Engine(settings.model_dir, settings.intra_op_threads, settings.planner_variant)
+    except ModelDirError as exc:
+        print(f"vadv2-serve: error: {exc}", file=sys.stderr)  # noqa: T201
+        return 2
+    signal.signal(signal.SIGTERM, _drained)
     # log_config=None: uvicorn's own loggers go through our handler (JSON lines too).
-    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level=settings.log_level,
-                timeout_graceful_shutdown=30, log_config=None)  # fmt: skip
+    uvicorn.run(create_app(settings, engine), host=settings.host, port=settings.port, log_level=settings.log_level,
+                timeout_graceful_shutdown=30, log_config=None, timeout_keep_alive=settings.keep_alive_s,
+                http=bounded_http(settings.header_timeout_s, settings.body_timeout_s))  # fmt: skip
     return 0
 
 

@@ -45,30 +45,50 @@ class ModelInfo:
 
 
 def load_manifest(model_dir: Path) -> ModelInfo:
+    """Reads and checks a model directory; every problem is a ModelDirError naming the file."""
     path = model_dir / "manifest.json"
     try:
         manifest = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
         raise ModelDirError(f"{path}: cannot read manifest ({exc})") from None
-    for key in ("name", "version", "files", "config", "checksum"):
+    if not isinstance(manifest, dict):
+        raise ModelDirError(f"{path}: not a vadv2-export manifest (not a JSON object)")
+    for key in ("name", "version", "files", "config", "checksum", "scene_groups", "planner", "encoder"):
         if key not in manifest:
             raise ModelDirError(f"{path}: not a vadv2-export manifest (no {key!r})")
-    for key, entry in manifest["files"].items():
-        file = model_dir / entry["path"]
-        if not file.is_file():
-            raise ModelDirError(f"{model_dir}: {key} file {entry['path']} is missing")
-        if sha256_file(file) != entry["sha256"]:
-            raise ModelDirError(
-                f"{model_dir}: {entry['path']} does not match its manifest checksum (corrupt or replaced)"
-            )
-    config = manifest["config"]
-    vocabulary = np.load(model_dir / manifest["files"]["vocabulary"]["path"], allow_pickle=False).astype(
-        np.float32
-    )
+    try:
+        for key, entry in manifest["files"].items():
+            file = model_dir / entry["path"]
+            if not file.is_file():
+                raise ModelDirError(f"{model_dir}: {key} file {entry['path']} is missing")
+            if sha256_file(file) != entry["sha256"]:
+                raise ModelDirError(
+                    f"{model_dir}: {entry['path']} does not match its manifest checksum (corrupt or replaced)"
+                )
+        config = manifest["config"]
+        vocab_path = model_dir / manifest["files"]["vocabulary"]["path"]
+        groups = [(g["name"], int(g["size"])) for g in manifest["scene_groups"]]
+        spec = FeatureSpec.from_config(config)
+        d_model, dt = int(config["d_model"]), float(config["dt"])
+    except ModelDirError:
+        raise
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise ModelDirError(
+            f"{path}: malformed vadv2-export manifest ({type(exc).__name__}: {exc})"
+        ) from None
+    try:
+        vocabulary = np.load(vocab_path, allow_pickle=False).astype(np.float32)
+    except (OSError, ValueError, TypeError) as exc:  # a pickled or truncated file, or not an array
+        raise ModelDirError(
+            f"{vocab_path}: not a plain numpy array ({str(exc).splitlines()[0][:200]})"
+        ) from None
+    if vocabulary.ndim != 3 or vocabulary.shape[2] != 2 or not len(vocabulary):
+        raise ModelDirError(
+            f"{vocab_path}: expected an (N, T, 2) vocabulary, got shape {list(vocabulary.shape)}"
+        )
     return ModelInfo(
         name=manifest["name"], version=str(manifest["version"]), checksum=manifest["checksum"], manifest=manifest,
-        vocabulary=vocabulary, spec=FeatureSpec.from_config(config),
-        groups=[(g["name"], int(g["size"])) for g in manifest["scene_groups"]], d_model=int(config["d_model"]), dt=float(config["dt"]),
+        vocabulary=vocabulary, spec=spec, groups=groups, d_model=d_model, dt=dt,
     )  # fmt: skip
 
 

@@ -48,4 +48,11 @@ class Metrics:
             "vadv2_rejections_total", "requests refused or dropped", ["reason"], registry=r
         )
         self.decisions = Counter("vadv2_decisions_total", "plans by decision", ["decision"], registry=r)
+        # Kept apart from request_duration: a client that left is neither a success nor our error.
+        self.client_disconnects = Counter(
+            "vadv2_client_disconnects_total",
+            "requests whose client went away before the answer",
+            ["route"],
+            registry=r,
+        )
         self.model_info = Info("vadv2_model", "the served model", registry=r)

@@ -18,10 +18,13 @@ from vadv2.models.features import FeatureError
 
 from .engine import Engine, ModelInfo
 from .protocol import (
+    MAX_COORD_M,
+    MAX_INPUT_ABS,
+    MAX_TOKENS_PER_GROUP,
     Confidence,
     Decision,
     ModelRef,
-    PlanRequest,
+    PlanOptions,
     PlanResponse,
     RankedTrajectory,
     RuleFilterReport,
@@ -31,16 +34,16 @@ from .protocol import (
 from .settings import Settings
 from .tensors import TensorError, from_json_value
 
-MAX_TOKENS_PER_GROUP = 1024
-MAX_COORD_M = 1000.0
-
 
 class InputError(ValueError):
-    """A 4xx-worthy problem with one field of a request."""
+    """A 4xx-worthy problem with one field of a request (`type_` is the envelope's error type)."""
 
-    def __init__(self, field: str, message: str, status: int = 422):
-        super().__init__(f"{field}: {message}")
-        self.field, self.message, self.status = field, message, status
+    def __init__(self, field: str | None, message: str, status: int = 422, type_: str = "validation_error"):
+        super().__init__(f"{field}: {message}" if field else message)
+        self.field, self.message, self.status, self.type = field, message, status, type_
+
+    def __reduce__(self):  # picklable with all its arguments: decoding runs in worker processes
+        return type(self), (self.field, self.message, self.status, self.type)
 
 
 @dataclass
@@ -68,7 +71,9 @@ class PlanJob:
 # ---------------------------------------------------------------------------------------- decode
 
 
-def parse_array(name: str, value: Any, dtype: str, ndim: int, max_elements: int = 1 << 24) -> np.ndarray:
+def parse_array(
+    name: str, value: Any, dtype: str, ndim: int, max_elements: int = 1 << 24, max_abs: float | None = None
+) -> np.ndarray:
     try:
         arr = value if isinstance(value, np.ndarray) else from_json_value(name, value, dtype, max_elements)
     except TensorError as exc:
@@ -87,15 +92,18 @@ def parse_array(name: str, value: Any, dtype: str, ndim: int, max_elements: int 
         arr = arr.astype(np.float32)
         if not np.isfinite(arr).all():
             raise InputError(name, "contains NaN or Inf")
+        if max_abs is not None and np.abs(arr).max(initial=0) > max_abs:
+            raise InputError(name, f"values beyond +-{max_abs:g}")
     return arr
 
 
 def parse_scene_group(info: ModelInfo, name: str, tokens: Any, mask: Any) -> tuple[np.ndarray, np.ndarray]:
-    t = parse_array(f"scene.{name}.tokens", tokens, "float32", 2)
-    if t.shape[1] != info.d_model or t.shape[0] > MAX_TOKENS_PER_GROUP:
+    t = parse_array(f"scene.{name}.tokens", tokens, "float32", 2, max_abs=MAX_INPUT_ABS)
+    # M >= 1: a group without tokens has nothing for attention to attend to (onnxruntime fails).
+    if t.shape[1] != info.d_model or not 1 <= t.shape[0] <= MAX_TOKENS_PER_GROUP:
         raise InputError(
             f"scene.{name}.tokens",
-            f"expected shape (M, {info.d_model}) with M <= {MAX_TOKENS_PER_GROUP}, got {list(t.shape)}",
+            f"expected shape (M, {info.d_model}) with 1 <= M <= {MAX_TOKENS_PER_GROUP}, got {list(t.shape)}",
         )
     m = np.ones(len(t), bool) if mask is None else parse_array(f"scene.{name}.mask", mask, "bool", 1)
     if m.shape != (len(t),):
@@ -106,12 +114,18 @@ def parse_scene_group(info: ModelInfo, name: str, tokens: Any, mask: Any) -> tup
 
 
 def _scene(
-    info: ModelInfo, req: PlanRequest, arrays: dict[str, np.ndarray]
+    info: ModelInfo, req: PlanOptions, arrays: dict[str, np.ndarray]
 ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     names = [g for g, _ in info.groups]
     grouped = {k[: -len("_tokens")] for k in arrays if k.endswith("_tokens") and k != "scene_tokens"}
-    if req.scene is not None or grouped:
-        given = dict(req.scene or {})
+    scene = getattr(req, "scene", None)
+    flat = arrays.get("scene_tokens", getattr(req, "scene_tokens", None))
+    if (scene is not None or grouped) and flat is not None:
+        raise InputError(
+            "scene_tokens", "send the scene either per group (scene) or ungrouped (scene_tokens)"
+        )
+    if scene is not None or grouped:
+        given = dict(scene or {})
         scene_names = set(given) | grouped
         if set(scene_names) != set(names):
             raise InputError("scene", f"expected exactly the groups {names}; got {sorted(scene_names)}")
@@ -122,8 +136,9 @@ def _scene(
             else:
                 out[g] = parse_scene_group(info, g, arrays[f"{g}_tokens"], arrays.get(f"{g}_mask"))
         return out
-    flat = arrays.get("scene_tokens", req.scene_tokens)
-    t, m = parse_scene_group(info, "scene_tokens", flat, arrays.get("scene_mask", req.scene_mask))
+    t, m = parse_scene_group(
+        info, "scene_tokens", flat, arrays.get("scene_mask", getattr(req, "scene_mask", None))
+    )
     total = sum(size for _, size in info.groups)
     if len(t) != total:
         raise InputError(
@@ -164,6 +179,8 @@ def _decode_image(name: str, b64: str, height: int, width: int) -> np.ndarray:
     from PIL import Image, UnidentifiedImageError
 
     try:
+        if not isinstance(b64, str):
+            raise InputError(name, "expected a base64 string")
         raw = base64.b64decode(b64, validate=True)
         with Image.open(io.BytesIO(raw)) as img:
             if img.format not in ("PNG", "JPEG"):
@@ -178,6 +195,11 @@ def _decode_image(name: str, b64: str, height: int, width: int) -> np.ndarray:
         if isinstance(exc, InputError):
             raise
         raise InputError(name, "not valid base64") from None
+    except Image.DecompressionBombError:
+        # Raised by Image.open itself for a header claiming a huge size, before our size check.
+        raise InputError(
+            name, f"expected a {width}x{height} image; this one claims far more pixels"
+        ) from None
     except (UnidentifiedImageError, OSError, SyntaxError):
         raise InputError(name, "corrupt or unreadable image data") from None
 
@@ -201,9 +223,10 @@ def parse_navi(info: ModelInfo, value: Any) -> np.ndarray:
 
 
 def decode(
-    req: PlanRequest, arrays: dict[str, np.ndarray], info: ModelInfo, settings: Settings, arrival: float
+    req: PlanOptions, arrays: dict[str, np.ndarray], info: ModelInfo, settings: Settings, arrival: float
 ) -> PlanJob:
-    """A validated request (+ binary tensors, when the body was safetensors) -> a PlanJob."""
+    """A validated request (ScenePlanRequest or ImagePlanRequest from JSON, BinaryPlanFields +
+    its tensors from safetensors) -> a PlanJob. Fields a form does not have read as None."""
     start = time.perf_counter()
     if req.top_k > settings.max_top_k:
         raise InputError("top_k", f"must be between 1 and {settings.max_top_k}")
@@ -216,12 +239,16 @@ def decode(
             f"must lie within the server's range [{settings.threshold_min}, {settings.threshold_max}]",
         )
     has_scene = (
-        req.scene is not None or req.scene_tokens is not None or any(k.endswith("_tokens") for k in arrays)
+        getattr(req, "scene", None) is not None
+        or getattr(req, "scene_tokens", None) is not None
+        or any(k.endswith("_tokens") for k in arrays)
     )
-    has_images = req.images is not None or "images" in arrays
+    images = arrays.get("images", getattr(req, "images", None))
+    has_images = images is not None
     if has_scene == has_images:
         raise InputError("scene", "send exactly one of an encoded scene (scene or scene_tokens) or images")
-    if req.rule_filter and not has_images:
+    rule_filter = getattr(req, "rule_filter", False)
+    if rule_filter and not has_images:
         raise InputError(
             "rule_filter",
             "needs images: it checks trajectories against the encoder's predicted agents and lanes",
@@ -230,8 +257,10 @@ def decode(
         ego = info.spec.ego_state(arrays.get("ego_state", req.ego_state))
     except FeatureError as exc:
         raise InputError(exc.field, exc.message) from None
+    if np.abs(ego).max(initial=0) > MAX_INPUT_ABS:
+        raise InputError("ego_state", f"values beyond +-{MAX_INPUT_ABS:g}")
     t = info.vocabulary.shape[1]
-    cand_value = arrays.get("candidates", req.candidates)
+    cand_value = arrays.get("candidates", getattr(req, "candidates", None))
     if cand_value is None:
         candidates = np.zeros((0, t, 2), np.float32)
     else:
@@ -250,11 +279,11 @@ def decode(
         ego_state=ego,
         candidates=candidates,
         scene=_scene(info, req, arrays) if has_scene else None,
-        images=_images(info, arrays.get("images", req.images)) if has_images else None,
+        images=_images(info, images) if has_images else None,
         top_k=req.top_k,
         threshold=threshold,
         return_distribution=req.return_distribution,
-        rule_filter=req.rule_filter,
+        rule_filter=rule_filter,
         arrival=arrival,
         deadline=arrival + deadline_ms / 1000.0,
         decode_ms=(time.perf_counter() - start) * 1000.0,

@@ -3,21 +3,51 @@
 Arrays in JSON are either nested lists or {"b64": base64 of little-endian bytes, "shape": [...],
 "dtype": "float32" | "uint8" | "bool" | ...}. Frames: ego frame, x forward, y left, metres,
 seconds.
+
+The models here describe every form the server accepts, so the OpenAPI document is the contract;
+`served_schema` then writes the served model's dimensions (group names, token width, navi classes,
+image size, ...) into it, so a request that is valid against the live document is one the server
+plans from. What JSON Schema cannot state (a mask as long as its tokens, a base64 buffer as long
+as its shape) the server checks and answers 422 naming the field.
 """
 
 from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Discriminator, Field, Strict, Tag
 
-ArrayJSON = Annotated[
-    Any, Field(description='nested list, or {"b64": str, "shape": [int], "dtype": str} (little-endian)')
-]
+# Limits that are part of the contract: the server refuses beyond them, the schema says so.
+MAX_TOKENS_PER_GROUP = 1024
+MAX_INPUT_ABS = 1e4  # scene tokens and ego state: layer-normalised features and SI units, far below this
+MAX_COORD_M = 1000.0  # candidate trajectory coordinates
+
+# Strict: a JSON number (int or float), never a bool or a numeric string; an integer literal too
+# large for a float is refused as "not a valid number" instead of overflowing later.
+Number = Annotated[float, Strict()]
+Flag = Annotated[bool, Strict()]
+Pixel = Annotated[int, Strict(), Field(ge=0, le=255)]
 
 
 class Request(BaseModel):
     model_config = ConfigDict(extra="forbid")
+
+
+class B64Tensor(Request):
+    """A tensor as base64 of its little-endian bytes, row-major."""
+
+    b64: str = Field(description="base64 of len = prod(shape) * itemsize bytes")
+    shape: list[Annotated[int, Strict(), Field(ge=0)]] = Field(max_length=8)
+    dtype: Literal["float32", "float64", "float16", "int64", "int32", "uint8", "bool"]
+
+
+Tokens = Annotated[list[list[Number]] | B64Tensor, Field(description="(M, D) float32 scene tokens")]
+Mask = Annotated[list[Flag] | B64Tensor, Field(description="(M,) bool, True = real token")]
+Trajectories = Annotated[list[list[list[Number]]] | B64Tensor, Field(description="(K, T, 2) metres")]
+ImageStack = Annotated[
+    list[list[list[Pixel]]] | B64Tensor | list[str],
+    Field(description="a (history, H, W) uint8 array, or one base64 PNG/JPEG per frame, oldest first"),
+]
 
 
 class PlanOptions(Request):
@@ -39,42 +69,69 @@ class PlanOptions(Request):
     request_id: str | None = Field(
         None, max_length=128, description="echoed in the response and logs; generated when absent"
     )
-    rule_filter: bool = Field(
-        False,
-        description="rule-based wrapper: drop trajectories that hit the encoder's predicted agents (along their "
-        "most likely motion) or leave its predicted lanes before ranking; image requests only",
-    )
 
 
 class SceneGroupInput(Request):
-    tokens: ArrayJSON = Field(description="(M, D) float32 scene tokens of this group")
-    mask: ArrayJSON | None = Field(None, description="(M,) bool, True = real token; all True when omitted")
+    tokens: Tokens = Field(description="(M, D) float32 scene tokens of this group")
+    mask: Mask | None = Field(None, description="(M,) bool, True = real token; all True when omitted")
 
 
-class PlanRequest(PlanOptions):
-    """Either an encoded scene (`scene` + navi + ego_state) or sensor images (`images`)."""
+class PlanInputs(PlanOptions):
+    navi: str | Annotated[int, Strict()] | list[Number] = Field(
+        description="navigation command: class name, class index, or one-hot vector"
+    )
+    ego_state: dict[str, Number] | list[Number] = Field(
+        description="ego state: named fields (GET /model) or a vector in that order"
+    )
+    candidates: Trajectories | None = Field(
+        None, description="(K, T, 2) extra trajectories to score beside the vocabulary"
+    )
+
+
+class ScenePlanRequest(PlanInputs):
+    """Plan from an encoded scene: `scene` (per group) or `scene_tokens` (ungrouped)."""
 
     scene: dict[str, SceneGroupInput] | None = Field(
         None, description="scene tokens per group (names and D from GET /model), e.g. map, agent, image"
     )
-    scene_tokens: ArrayJSON | None = Field(
+    scene_tokens: Tokens | None = Field(
         None,
         description="ungrouped (M, D) tokens: split into groups by the manifest's default group sizes, in cascade order",
     )
-    scene_mask: ArrayJSON | None = Field(None, description="(M,) bool mask for scene_tokens")
-    images: ArrayJSON | list[str] | None = Field(
-        None,
-        description="sensor stack: a (history, H, W) uint8 array, or one base64 PNG/JPEG per frame, oldest first",
+    scene_mask: Mask | None = Field(None, description="(M,) bool mask for scene_tokens")
+
+
+class ImagePlanRequest(PlanInputs):
+    """Plan from sensor images (the encoder runs first)."""
+
+    images: ImageStack
+    rule_filter: bool = Field(
+        False,
+        description="rule-based wrapper: drop trajectories that hit the encoder's predicted agents (along their "
+        "most likely motion) or leave its predicted lanes before ranking",
     )
-    navi: str | int | list[float] = Field(
-        description="navigation command: class name, class index, or one-hot vector"
-    )
-    ego_state: dict[str, float] | list[float] = Field(
-        description="ego state: named fields (GET /model) or a vector in that order"
-    )
-    candidates: ArrayJSON | None = Field(
-        None, description="(K, T, 2) extra trajectories to score beside the vocabulary"
-    )
+
+
+def _plan_form(value: Any) -> str:
+    return "sensor_images" if isinstance(value, dict) and "images" in value else "encoded_scene"
+
+
+# A JSON /plan body: exactly one of the two input forms (oneOf in the OpenAPI document).
+PlanBody = Annotated[
+    Annotated[ScenePlanRequest, Tag("encoded_scene")] | Annotated[ImagePlanRequest, Tag("sensor_images")],
+    Discriminator(_plan_form),
+]
+PLAN_FORMS = ("encoded_scene", "sensor_images")  # the tags pydantic puts first in an error's loc
+
+
+class PlanRequest(PlanOptions):
+    """A request whose tensors travel beside it: the fields of a safetensors /plan body (its
+    __metadata__, each value a JSON text or a plain string; navi and ego_state may come as tensors
+    instead), and of in-process callers that hand `decode` their arrays."""
+
+    navi: str | Annotated[int, Strict()] | list[Number] | None = None
+    ego_state: dict[str, Number] | list[Number] | None = None
+    rule_filter: bool = False
 
 
 class Waypoint(BaseModel):
@@ -236,3 +293,74 @@ class V2ModelMetadata(BaseModel):
     platform: str
     inputs: list[V2TensorMeta]
     outputs: list[V2TensorMeta]
+
+
+# The served model's dimensions in the OpenAPI document ------------------------------------------
+
+
+def _number(limit: float) -> dict:
+    return {"type": "number", "minimum": -limit, "maximum": limit}
+
+
+def _matrix(rows: tuple[int, int], width: int, item: dict) -> dict:
+    return {"type": "array", "minItems": rows[0], "maxItems": rows[1],
+            "items": {"type": "array", "minItems": width, "maxItems": width, "items": item}}  # fmt: skip
+
+
+def served_schema(components: dict, *, groups: list[tuple[str, int]], d_model: int, navi_classes: list[str],
+                  ego_fields: list[str], image_shape: tuple[int, int, int], num_waypoints: int, max_candidates: int,
+                  max_top_k: int, threshold_range: tuple[float, float]) -> None:  # fmt: skip
+    """Writes the served model's dimensions and the server's limits into the generated components
+    (in place): the nested-list forms get their exact shapes, names and ranges."""
+    b64 = {"$ref": "#/components/schemas/B64Tensor"}
+    flag = {"type": "boolean"}
+    tokens = _matrix((1, MAX_TOKENS_PER_GROUP), d_model, _number(MAX_INPUT_ABS))
+    group = components["SceneGroupInput"]["properties"]
+    group["tokens"] = {"anyOf": [tokens, b64], "description": group["tokens"]["description"]}
+    group["mask"] = {"anyOf": [{"type": "array", "items": flag, "minItems": 1, "maxItems": MAX_TOKENS_PER_GROUP}, b64,
+                               {"type": "null"}], "description": group["mask"]["description"]}  # fmt: skip
+    total = sum(size for _, size in groups)
+    one_hots = [[1.0 if i == j else 0.0 for j in range(len(navi_classes))] for i in range(len(navi_classes))]
+    navi = {"anyOf": [{"type": "string", "enum": navi_classes},
+                      {"type": "integer", "minimum": 0, "maximum": len(navi_classes) - 1},
+                      {"type": "array", "enum": one_hots}], "description": "class name, class index, or one-hot vector"}  # fmt: skip
+    ego = {"anyOf": [{"type": "object", "properties": {f: _number(MAX_INPUT_ABS) for f in ego_fields},
+                      "required": ego_fields, "additionalProperties": False},
+                     {"type": "array", "items": _number(MAX_INPUT_ABS), "minItems": len(ego_fields), "maxItems": len(ego_fields)}],
+           "description": f"ego state: {ego_fields} by name or as a vector in that order"}  # fmt: skip
+    trajectory = _matrix((num_waypoints, num_waypoints), 2, _number(MAX_COORD_M))
+    candidates = {"anyOf": [{"type": "array", "maxItems": max_candidates, "items": trajectory}, b64, {"type": "null"}],
+                  "description": f"(K, {num_waypoints}, 2) extra trajectories, K <= {max_candidates}"}  # fmt: skip
+    history, height, width = image_shape
+    pixel = {"type": "integer", "minimum": 0, "maximum": 255}
+    frames = {
+        "type": "array",
+        "minItems": history,
+        "maxItems": history,
+        "items": _matrix((height, height), width, pixel),
+    }
+    encoded = {"type": "array", "minItems": history, "maxItems": history, "items": {"type": "string", "format": "byte"},
+               "description": f"{history} base64 PNG/JPEG frames of {width}x{height}, oldest first"}  # fmt: skip
+    for name in ("ScenePlanRequest", "ImagePlanRequest", "PlanRequest"):
+        props = components[name]["properties"]
+        props["top_k"]["maximum"] = max_top_k
+        threshold = props["confidence_threshold"]["anyOf"][0]
+        threshold["minimum"], threshold["maximum"] = threshold_range
+        if name != "PlanRequest":
+            props["navi"], props["ego_state"], props["candidates"] = navi, ego, candidates
+    scene = components["ScenePlanRequest"]["properties"]
+    scene["scene"] = {"anyOf": [{"type": "object", "properties": {g: {"$ref": "#/components/schemas/SceneGroupInput"}
+                                                                   for g, _ in groups},
+                                 "required": [g for g, _ in groups], "additionalProperties": False}, {"type": "null"}],
+                      "description": scene["scene"]["description"]}  # fmt: skip
+    scene["scene_tokens"] = {"anyOf": [_matrix((total, total), d_model, _number(MAX_INPUT_ABS)), b64, {"type": "null"}],
+                             "description": f"ungrouped ({total}, {d_model}) tokens in cascade order {dict(groups)}"}  # fmt: skip
+    scene["scene_mask"] = {"anyOf": [{"type": "array", "items": flag, "minItems": total, "maxItems": total}, b64,
+                                     {"type": "null"}], "description": scene["scene_mask"]["description"]}  # fmt: skip
+    # An encoded scene comes either per group or ungrouped: exactly one of the two.
+    components["ScenePlanRequest"]["oneOf"] = [
+        {"required": ["scene"], "not": {"required": ["scene_tokens"]}},
+        {"required": ["scene_tokens"], "not": {"required": ["scene"]}},
+    ]
+    components["ImagePlanRequest"]["properties"]["images"] = {"anyOf": [frames, {"$ref": "#/components/schemas/B64Tensor"}, encoded],
+                                                              "description": "sensor stack, oldest frame first"}  # fmt: skip

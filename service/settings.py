@@ -59,6 +59,29 @@ class Settings(BaseSettings):
         256, ge=0, le=4096, description="largest number of extra candidate trajectories per request"
     )
     max_body_bytes: int = Field(16 << 20, ge=1024, description="request body size limit")
+    # Large bodies are decoded (JSON parse, base64, PNG, validation) in worker processes: a thread
+    # does not help, json.loads holds the GIL for ~300 ms on a 16 MB nested-list body.
+    decode_workers: int = Field(2, ge=1, le=64, description="processes that decode large request bodies")
+    inline_decode_bytes: int = Field(
+        128 << 10,
+        ge=0,
+        description="bodies up to this size are decoded in the server process (cheaper than IPC)",
+    )
+    max_decode_queue: int = Field(
+        8,
+        ge=1,
+        le=1024,
+        description="large bodies decoding or waiting to decode, beyond which new ones get 429",
+    )
+    header_timeout_s: float = Field(
+        10.0, gt=0, le=600, description="time a client has to send its request headers"
+    )
+    body_timeout_s: float = Field(
+        60.0, gt=0, le=3600, description="time a client has to send its request body"
+    )
+    keep_alive_s: float = Field(
+        5.0, gt=0, le=600, description="idle time after which a keep-alive connection is closed"
+    )
     warmup_runs: int = Field(3, ge=0, le=100, description="inference runs before readiness")
     log_level: str = Field("info", pattern="^(debug|info|warning|error)$", description="log level")
     log_format: str = Field(

@@ -1,18 +1,18 @@
 """Array transport: nested JSON lists, base64 little-endian buffers, and the safetensors binary
-format (https://huggingface.co/docs/safetensors: 8-byte little-endian header length, a JSON header
-of {name: {dtype, shape, data_offsets}} plus "__metadata__", then the raw buffers). safetensors is
-a standard that carries no code, so parsing it is safe; it is implemented here with numpy alone so
-the service needs no extra package. Every decoder raises TensorError naming the field. The
-writers live in the client SDK (vadv2_client.codec): each side owns one direction."""
+format (https://huggingface.co/docs/safetensors). safetensors bodies are read by the `safetensors`
+package, which checks the header, every offset (in order, no overlap, no gap) and shape arithmetic
+without overflow; this module wraps its errors in ours. Every decoder raises TensorError naming the
+field. The writers live in the client SDK (vadv2_client.codec): each side owns one direction."""
 
 from __future__ import annotations
 
 import base64
 import binascii
 import json
-import struct
+import math
 
 import numpy as np
+import safetensors
 
 # safetensors dtype names <-> numpy, little-endian
 DTYPES = {
@@ -35,7 +35,7 @@ JSON_DTYPES = {
     "uint8": "u1",
     "bool": "?",
 }
-MAX_HEADER_BYTES = 1 << 20
+MAX_DIMS = 8  # no input has more than 4; a bound keeps shape checks cheap
 
 
 class TensorError(ValueError):
@@ -44,6 +44,27 @@ class TensorError(ValueError):
         self.field = field
         self.message = message
 
+    def __reduce__(self):  # picklable with its two arguments (decoding runs in worker processes)
+        return type(self), (self.field, self.message)
+
+
+def element_count(field: str, shape, max_elements: int) -> int:
+    """The number of elements of `shape`, refusing anything but a short list of non-negative
+    ints and any product over `max_elements`. math.prod works on Python ints, so a shape such as
+    [2**62, 4, 256] is refused instead of overflowing int64 on its way to reshape."""
+    if (
+        not isinstance(shape, list | tuple)
+        or len(shape) > MAX_DIMS
+        or not all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in shape)
+    ):
+        raise TensorError(field, f"shape must be a list of at most {MAX_DIMS} non-negative integers")
+    count = math.prod(shape)
+    if count > max_elements:
+        raise TensorError(
+            field, f"shape {list(shape)} holds {count} elements, over the limit of {max_elements}"
+        )
+    return count
+
 
 def from_json_value(field: str, value, dtype: str, max_elements: int) -> np.ndarray:
     """A nested list, or {"b64": ..., "shape": [...], "dtype": ...} -> ndarray of `dtype`."""
@@ -51,8 +72,12 @@ def from_json_value(field: str, value, dtype: str, max_elements: int) -> np.ndar
         return from_base64(field, value, max_elements)
     try:
         arr = np.asarray(value, dtype=dtype)
-    except (TypeError, ValueError):
-        raise TensorError(field, f"expected a rectangular nested list of {dtype} numbers") from None
+    except (TypeError, ValueError, OverflowError, RecursionError):
+        # OverflowError: 300 or -1 as uint8, a 400-digit integer as a float; RecursionError: nesting
+        # deeper than numpy's limit.
+        raise TensorError(
+            field, f"expected a rectangular nested list of {dtype} numbers within the type's range"
+        ) from None
     if arr.dtype == object or arr.size > max_elements:
         raise TensorError(
             field, f"expected a rectangular nested list of at most {max_elements} {dtype} numbers"
@@ -66,67 +91,47 @@ def from_base64(field: str, value: dict, max_elements: int) -> np.ndarray:
         raise TensorError(
             field, f"a base64 tensor needs exactly the keys b64, shape, dtype; got {sorted(keys)}"
         )
-    dtype = JSON_DTYPES.get(value["dtype"])
+    name = value["dtype"]
+    dtype = JSON_DTYPES.get(name) if isinstance(name, str) else None  # a list or dict is unhashable
     if dtype is None:
-        raise TensorError(
-            field, f"dtype {value['dtype']!r} not supported; expected one of {sorted(JSON_DTYPES)}"
-        )
+        raise TensorError(field, f"dtype must be one of {sorted(JSON_DTYPES)}")
     shape = value["shape"]
-    if not isinstance(shape, list) or not all(isinstance(d, int) and d >= 0 for d in shape):
-        raise TensorError(field, "shape must be a list of non-negative integers")
-    count = int(np.prod(shape)) if shape else 1
-    if count > max_elements:
-        raise TensorError(field, f"{count} elements exceed the limit of {max_elements}")
+    count = element_count(field, shape, max_elements)
+    if not isinstance(value["b64"], str):
+        raise TensorError(field, "b64 must be a base64 string")
     try:
         raw = base64.b64decode(value["b64"], validate=True)
-    except (binascii.Error, TypeError, ValueError):
+    except (binascii.Error, ValueError):
         raise TensorError(field, "b64 is not valid base64") from None
-    if len(raw) != count * np.dtype(dtype).itemsize:
-        raise TensorError(
-            field,
-            f"{len(raw)} bytes do not match shape {shape} of {value['dtype']} ({count * np.dtype(dtype).itemsize} bytes)",
-        )
+    expected = count * np.dtype(dtype).itemsize
+    if len(raw) != expected:
+        raise TensorError(field, f"{len(raw)} bytes do not match shape {shape} of {name} ({expected} bytes)")
     return np.frombuffer(raw, dtype=dtype).reshape(shape)
 
 
-def read_safetensors(body: bytes, max_elements: int) -> tuple[dict[str, np.ndarray], dict[str, str]]:
-    """Parse a safetensors buffer -> (tensors, metadata), validating every offset."""
-    if len(body) < 8:
-        raise TensorError("body", "too short for a safetensors buffer (needs an 8-byte header length)")
-    (header_len,) = struct.unpack("<Q", body[:8])
-    if header_len > MAX_HEADER_BYTES or 8 + header_len > len(body):
-        raise TensorError(
-            "body", f"safetensors header length {header_len} is invalid for a {len(body)}-byte body"
-        )
+def read_safetensors(
+    body: bytes, names: set[str], max_elements: int
+) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+    """A safetensors buffer -> (tensors, metadata). Tensors must be named from `names`, as a JSON
+    body may carry only known fields."""
     try:
-        header = json.loads(body[8 : 8 + header_len])
-    except (UnicodeDecodeError, json.JSONDecodeError):
-        raise TensorError("body", "safetensors header is not valid JSON") from None
-    if not isinstance(header, dict):
-        raise TensorError("body", "safetensors header must be a JSON object")
-    metadata = header.pop("__metadata__", {}) or {}
-    if not isinstance(metadata, dict) or not all(isinstance(v, str) for v in metadata.values()):
-        raise TensorError("body", "__metadata__ must map strings to strings")
-    data = memoryview(body)[8 + header_len :]
+        entries = safetensors.deserialize(body)
+    except Exception as exc:  # SafetensorError, and whatever else the Rust side raises for bad input
+        raise TensorError("body", f"not a valid safetensors buffer ({str(exc)[:200]})") from None
+    unknown = sorted(n for n, _ in entries if n not in names)
+    if unknown:
+        raise TensorError(unknown[0], f"unknown tensors {unknown}; expected names from {sorted(names)}")
     tensors, total = {}, 0
-    for name, info in header.items():
-        try:
-            dtype = DTYPES[info["dtype"]]
-            shape = [int(d) for d in info["shape"]]
-            start, end = (int(o) for o in info["data_offsets"])
-        except (KeyError, TypeError, ValueError):
-            raise TensorError(
-                name, f"safetensors entry needs dtype (one of {sorted(DTYPES)}), shape and data_offsets"
-            ) from None
-        count = int(np.prod(shape)) if shape else 1
-        total += count
-        if min(shape, default=0) < 0 or total > max_elements:
-            raise TensorError(
-                name, f"shape {shape} is negative or exceeds the limit of {max_elements} elements"
-            )
-        if not 0 <= start <= end <= len(data) or end - start != count * np.dtype(dtype).itemsize:
-            raise TensorError(
-                name, f"data_offsets [{start}, {end}] do not fit shape {shape} of {info['dtype']} in the body"
-            )
-        tensors[name] = np.frombuffer(data[start:end], dtype=dtype).reshape(shape)
+    for name, entry in entries:
+        dtype = DTYPES.get(entry["dtype"])
+        if dtype is None:
+            raise TensorError(name, f"dtype {entry['dtype']} not supported; expected one of {sorted(DTYPES)}")
+        total += element_count(name, entry["shape"], max_elements)
+        if total > max_elements:
+            raise TensorError(name, f"the tensors hold more than {max_elements} elements in all")
+        tensors[name] = np.frombuffer(entry["data"], dtype=dtype).reshape(entry["shape"])
+    # The library has validated the header (length, JSON, string-to-string __metadata__), but
+    # does not return its metadata for an in-memory buffer: read that one key from it.
+    header_len = int.from_bytes(body[:8], "little")
+    metadata = json.loads(body[8 : 8 + header_len]).get("__metadata__") or {}
     return tensors, metadata

@@ -20,8 +20,21 @@ from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse, Response
 from pydantic import ValidationError
 
+from .batcher import DeadlineExceeded, Overloaded
+from .decoding import parse_json, read_body, unless_disconnected, validation_error
+from .errors import ServiceError
 from .pipeline import InputError, PlanJob, parse_array, parse_navi, parse_scene_group
-from .protocol import Health, V2InferRequest, V2InferResponse, V2ModelMetadata, V2Tensor, V2TensorMeta
+from .protocol import (
+    MAX_COORD_M,
+    MAX_INPUT_ABS,
+    Health,
+    V2InferRequest,
+    V2InferResponse,
+    V2ModelMetadata,
+    V2Tensor,
+    V2TensorMeta,
+)
+from .tensors import TensorError, element_count
 
 V2_DTYPES = {
     "BOOL": "?",
@@ -34,20 +47,21 @@ V2_DTYPES = {
 }
 V2_NAMES = {np.dtype(v): k for k, v in V2_DTYPES.items()}
 HEADER_LENGTH = "inference-header-content-length"
+OUTPUTS = ("logits", "probabilities", "candidate_logits", "candidate_probabilities")
 
 
 def _shape(spec_shape: list) -> list[int]:
     return [-1 if isinstance(d, str) else int(d) for d in spec_shape]
 
 
-def build_router(get_state, service_error) -> APIRouter:
+def build_router(get_state) -> APIRouter:
     router = APIRouter(prefix="/v2", tags=["open inference protocol v2"])
 
     def check_model(st, name: str):
         if st.engine is None:
-            raise service_error(503, "not_ready", "model is loading", retry_after=1)
+            raise ServiceError(503, "not_ready", "model is loading", retry_after=1)
         if name != st.engine.info.name:
-            raise service_error(
+            raise ServiceError(
                 404, "not_found", f"unknown model {name!r}; this server serves {st.engine.info.name!r}"
             )
         return st.engine.info
@@ -59,7 +73,7 @@ def build_router(get_state, service_error) -> APIRouter:
     @router.get("/health/ready", response_model=Health)
     async def ready(request: Request):
         if not get_state(request).ready:
-            raise service_error(503, "not_ready", "model is loading or shutting down", retry_after=1)
+            raise ServiceError(503, "not_ready", "model is loading or shutting down", retry_after=1)
         return Health(status="ready")
 
     @router.get("/models/{name}", response_model=V2ModelMetadata)
@@ -78,7 +92,7 @@ def build_router(get_state, service_error) -> APIRouter:
         st = get_state(request)
         check_model(st, name)
         if not st.ready:
-            raise service_error(503, "not_ready", "model is loading or shutting down", retry_after=1)
+            raise ServiceError(503, "not_ready", "model is loading or shutting down", retry_after=1)
         return Health(status="ready")
 
     @router.post("/models/{name}/infer", response_model=V2InferResponse, openapi_extra={"requestBody": {"required": True, "content": {
@@ -90,52 +104,34 @@ def build_router(get_state, service_error) -> APIRouter:
         st = get_state(request)
         info = check_model(st, name)
         if not st.ready:
-            raise service_error(503, "not_ready", "model is loading or shutting down", retry_after=1)
-        body = await request.body()
-        if len(body) > st.settings.max_body_bytes:
-            raise service_error(
-                413, "payload_too_large", f"body exceeds the limit of {st.settings.max_body_bytes} bytes"
-            )
-        header_len = int(request.headers.get(HEADER_LENGTH, len(body)))
+            raise ServiceError(503, "not_ready", "model is loading or shutting down", retry_after=1)
+        body = await read_body(request, st.settings.max_body_bytes)
         try:
-            req = V2InferRequest.model_validate(json.loads(body[:header_len]))
-            tensors = _decode_inputs(req, memoryview(body)[header_len:])
-            jobs = _jobs(info, st.settings, tensors, req.id, arrival)
-        except (json.JSONDecodeError, UnicodeDecodeError, ValueError) as exc:
-            if isinstance(exc, InputError):
-                raise service_error(422, "validation_error", str(exc), exc.field) from None
-            if isinstance(exc, ValidationError):
-                raise service_error(422, "validation_error", str(exc.errors()[0]["msg"]), None) from None
-            raise service_error(400, "bad_request", f"malformed v2 request: {exc}") from None
+            request_id, wanted, jobs = await unless_disconnected(
+                request, st.decoder.run(decode_v2_body, body, request.headers.get(HEADER_LENGTH), arrival)
+            )
+        except InputError as exc:
+            raise ServiceError.from_input(exc) from None
         futures = []
         for job in jobs:
             try:
                 futures.append(st.batcher.submit(job))
-            except Exception as exc:  # Overloaded: those already queued still run, and are discarded
+            except Overloaded as exc:
+                for f in futures:  # the rows already queued are dropped by the batcher, not run
+                    f.cancel()
                 st.metrics.rejections.labels("queue_full").inc()
-                raise service_error(429, "overloaded", str(exc), retry_after=st.drain_estimate_s()) from None
+                raise ServiceError(429, "overloaded", str(exc), retry_after=st.drain_estimate_s()) from None
         try:
-            rows = [r for r, _ in await asyncio.gather(*futures)]
-        except Exception as exc:
-            raise service_error(504, "deadline_exceeded", str(exc)) from None
-        outputs = {
-            k: np.stack([r[k] for r in rows])
-            for k in ("logits", "probabilities", "candidate_logits", "candidate_probabilities")
-        }
-        wanted = (
-            {o.name: (o.parameters or {}).get("binary_data", False) for o in req.outputs}
-            if req.outputs
-            else {k: False for k in outputs}
-        )
-        unknown = set(wanted) - set(outputs)
-        if unknown:
-            raise service_error(
-                422,
-                "validation_error",
-                f"unknown outputs {sorted(unknown)}; choose from {sorted(outputs)}",
-                "outputs",
+            rows = [r for r, _ in await unless_disconnected(request, asyncio.gather(*futures))]
+        except DeadlineExceeded as exc:
+            raise ServiceError(504, "deadline_exceeded", str(exc)) from None
+        # Anything else (an onnxruntime failure) is an internal error: the generic 500 handler.
+        outputs = {k: np.stack([r[k] for r in rows]) for k in OUTPUTS}
+        if not all(np.isfinite(v).all() for v in outputs.values()):
+            raise ServiceError(
+                422, "validation_error", "the inputs drove the planner to non-finite scores", "inputs"
             )
-        return _encode(info, req.id, outputs, wanted)
+        return _encode(info, request_id, outputs, wanted)
 
     return router
 
@@ -144,7 +140,36 @@ def _np_dtype(manifest_dtype: str) -> str:
     return {"float32": "<f4", "bool": "?", "uint8": "u1"}[manifest_dtype]
 
 
-def _decode_inputs(req: V2InferRequest, binary: memoryview) -> dict[str, np.ndarray]:
+def decode_v2_body(body: bytes, header_length: str | None, arrival: float, *, info, settings):
+    """A v2 infer body (JSON, or JSON header + binary tensors) -> (request id, {output: binary?},
+    one PlanJob per batch row). Runs in a decode worker for large bodies."""
+    if header_length is None:
+        header_len = len(body)
+    elif header_length.isdigit() and int(header_length) <= len(body):
+        header_len = int(header_length)
+    else:
+        raise InputError(
+            "Inference-Header-Content-Length",
+            f"must be a byte count between 0 and the body's {len(body)} bytes",
+            400,
+            "bad_request",
+        )
+    payload = parse_json(memoryview(body)[:header_len])
+    try:
+        req = V2InferRequest.model_validate(payload)
+    except ValidationError as exc:
+        raise validation_error(exc) from None
+    wanted = {o.name: (o.parameters or {}).get("binary_data") is True for o in req.outputs or []} or {
+        k: False for k in OUTPUTS
+    }
+    unknown = set(wanted) - set(OUTPUTS)
+    if unknown:
+        raise InputError("outputs", f"unknown outputs {sorted(unknown)}; choose from {list(OUTPUTS)}")
+    tensors = _decode_inputs(req, memoryview(body)[header_len:], settings.max_body_bytes)
+    return req.id, wanted, _jobs(info, settings, tensors, req.id, arrival)
+
+
+def _decode_inputs(req: V2InferRequest, binary: memoryview, max_elements: int) -> dict[str, np.ndarray]:
     out, offset = {}, 0
     for t in req.inputs:
         dtype = V2_DTYPES.get(t.datatype)
@@ -152,13 +177,17 @@ def _decode_inputs(req: V2InferRequest, binary: memoryview) -> dict[str, np.ndar
             raise InputError(
                 t.name, f"datatype {t.datatype!r} not supported; expected one of {sorted(V2_DTYPES)}"
             )
-        count = int(np.prod(t.shape)) if t.shape else 1
+        try:
+            count = element_count(t.name, t.shape, max_elements)
+        except TensorError as exc:
+            raise InputError(exc.field, exc.message) from None
         size = (t.parameters or {}).get("binary_data_size")
         if size is not None:
-            if size != count * np.dtype(dtype).itemsize or offset + size > len(binary):
+            nbytes = count * np.dtype(dtype).itemsize
+            if type(size) is not int or size != nbytes or offset + size > len(binary):
                 raise InputError(
                     t.name,
-                    f"binary_data_size {size} does not match shape {t.shape} of {t.datatype} or the body",
+                    f"binary_data_size must be the integer {nbytes} (shape {t.shape} of {t.datatype}) within the body",
                 )
             arr = np.frombuffer(binary[offset : offset + size], dtype=dtype).reshape(t.shape)
             offset += size
@@ -167,7 +196,7 @@ def _decode_inputs(req: V2InferRequest, binary: memoryview) -> dict[str, np.ndar
                 raise InputError(t.name, "needs data or parameters.binary_data_size")
             try:
                 arr = np.asarray(t.data, dtype=dtype).reshape(t.shape)
-            except (TypeError, ValueError):
+            except (TypeError, ValueError, OverflowError, RecursionError):
                 raise InputError(
                     t.name, f"data does not fill shape {t.shape} with {t.datatype} values"
                 ) from None
@@ -184,11 +213,17 @@ def _jobs(info, settings, tensors: dict[str, np.ndarray], request_id, arrival: f
             "inputs",
             f"expected inputs {needed} (+ optional candidates); missing {missing}, unknown {sorted(unknown)}",
         )
+    for name, arr in tensors.items():
+        if arr.ndim == 0:
+            raise InputError(name, "needs a batch dimension first")
     b = len(tensors["navi"])
+    # Each row is one queued job: a batch beyond the queue could never be admitted whole.
+    if not 1 <= b <= settings.max_queue_size:
+        raise InputError("navi", f"batch size must be between 1 and {settings.max_queue_size}, got {b}")
     t = info.vocabulary.shape[1]
     cands = tensors.get("candidates", np.zeros((b, 0, t, 2), np.float32))
     for name, arr in tensors.items():
-        if arr.ndim == 0 or len(arr) != b:
+        if len(arr) != b:
             raise InputError(name, f"every input needs the same batch size {b} on its first dimension")
     jobs = []
     for i in range(b):
@@ -196,13 +231,15 @@ def _jobs(info, settings, tensors: dict[str, np.ndarray], request_id, arrival: f
             g: parse_scene_group(info, g, tensors[f"{g}_tokens"][i], tensors[f"{g}_mask"][i])
             for g, _ in info.groups
         }
-        c = parse_array("candidates", cands[i], "float32", 3)
+        c = parse_array("candidates", cands[i], "float32", 3, max_abs=MAX_COORD_M)
         if c.shape[1:] != (t, 2) or len(c) > settings.max_candidates:
             raise InputError("candidates", f"expected (B, K, {t}, 2) with K <= {settings.max_candidates}")
         try:
             ego = info.spec.ego_state(tensors["ego_state"][i])
         except ValueError as exc:
             raise InputError("ego_state", str(exc)) from None
+        if np.abs(ego).max(initial=0) > MAX_INPUT_ABS:
+            raise InputError("ego_state", f"values beyond +-{MAX_INPUT_ABS:g}")
         jobs.append(PlanJob(
             request_id=f"{request_id or 'v2'}[{i}]", navi=parse_navi(info, tensors["navi"][i].astype(np.float32)), ego_state=ego,
             candidates=c, scene=scene, images=None, top_k=1, threshold=settings.confidence_threshold,

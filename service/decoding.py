@@ -1,0 +1,186 @@
+"""Reading and decoding request bodies without stalling the event loop.
+
+`read_body` enforces the size limit while the body arrives, so a chunked upload (no
+Content-Length) is refused after max_body_bytes, not after it has been buffered whole.
+
+Decoding a large body (JSON parse, base64, PNG, pydantic validation, array checks) is CPU work that
+holds the GIL: json.loads alone takes ~300 ms on a 16 MB nested-list body and does not let another
+thread run meanwhile, so a thread pool would still stall /healthz. Bodies over
+inline_decode_bytes therefore go to a small pool of worker processes (`Decoder`); each worker
+holds the model's ModelInfo and the settings, handed over once by the pool initializer. Small
+bodies decode in the server process, where a decode costs less than the hand-over would.
+
+The decoders are plain functions of (body, ..., info, settings) that raise InputError (picklable,
+so a worker's 4xx reaches the handler intact).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import multiprocessing
+import os
+from collections.abc import Awaitable, Callable
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from typing import TypeVar
+
+from pydantic import TypeAdapter, ValidationError
+from starlette.requests import ClientDisconnect, Request
+
+from .engine import ModelInfo
+from .errors import ServiceError
+from .pipeline import InputError, PlanJob, decode
+from .protocol import PLAN_FORMS, PlanBody, PlanRequest
+from .settings import Settings
+from .tensors import TensorError, read_safetensors
+
+log = logging.getLogger("vadv2.service")
+
+SAFETENSORS = "application/x-safetensors"
+T = TypeVar("T")
+_PLAN_BODY = TypeAdapter(PlanBody)
+_worker: tuple[ModelInfo, Settings] | None = None  # set in each worker process by _init_worker
+
+
+async def read_body(request: Request, limit: int) -> bytes:
+    """The whole body, refusing (413) as soon as more than `limit` bytes have arrived."""
+    body = bytearray()
+    async for chunk in request.stream():
+        body += chunk
+        if len(body) > limit:
+            raise ServiceError(413, "payload_too_large", f"body exceeds the limit of {limit} bytes")
+    return bytes(body)
+
+
+async def unless_disconnected(request: Request, work: Awaitable[T]) -> T:
+    """Awaits `work`, or raises ClientDisconnect (cancelling it) if the client goes away first.
+    Call after the body is read: the server's next receive() then waits for the disconnect."""
+    task = asyncio.ensure_future(work)
+    gone = asyncio.ensure_future(request.receive())
+    try:
+        done, _ = await asyncio.wait({task, gone}, return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        gone.cancel()
+    if task in done:
+        return task.result()
+    task.cancel()  # a queued plan's future: the batcher drops it without running it
+    raise ClientDisconnect()
+
+
+def parse_json(body: bytes | memoryview):
+    try:
+        return json.loads(bytes(body))
+    except RecursionError:
+        raise InputError(None, "body nests deeper than the JSON parser allows", 400, "bad_request") from None
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InputError(None, f"body is not valid JSON ({exc})", 400, "bad_request") from None
+
+
+def validation_error(exc: ValidationError) -> InputError:
+    """pydantic's first error -> InputError naming the field (without the /plan form's tag)."""
+    first = exc.errors()[0]
+    loc = [str(p) for p in first["loc"]]
+    if loc and loc[0] in PLAN_FORMS:
+        loc = loc[1:]
+    where = ".".join(loc)
+    return InputError(where or None, f"{where}: {first['msg']}" if where else first["msg"])
+
+
+def tensor_names(info: ModelInfo) -> set[str]:
+    """The tensors a safetensors /plan body may carry: the JSON fields that are arrays."""
+    groups = {f"{g}_{part}" for g, _ in info.groups for part in ("tokens", "mask")}
+    return groups | {"scene_tokens", "scene_mask", "images", "navi", "ego_state", "candidates"}
+
+
+def decode_plan_body(
+    body: bytes, ctype: str, arrival: float, *, info: ModelInfo, settings: Settings
+) -> PlanJob:
+    """A /plan body (JSON or safetensors) -> a PlanJob, or InputError."""
+    if ctype == "application/json":
+        payload = parse_json(body)
+        try:
+            req = _PLAN_BODY.validate_python(payload)
+        except ValidationError as exc:
+            raise validation_error(exc) from None
+        return decode(req, {}, info, settings, arrival)
+    if ctype == SAFETENSORS:
+        try:
+            tensors, metadata = read_safetensors(
+                body, tensor_names(info), max_elements=settings.max_body_bytes
+            )
+        except TensorError as exc:
+            raise InputError(exc.field, exc.message) from None
+        fields = {}
+        for key, text in metadata.items():
+            try:
+                fields[key] = json.loads(text)
+            except (json.JSONDecodeError, RecursionError):
+                fields[key] = text  # plain strings (navi="follow_lane", request_id) need no quoting
+        try:
+            req = PlanRequest.model_validate(fields)
+        except ValidationError as exc:
+            raise validation_error(exc) from None
+        return decode(req, tensors, info, settings, arrival)
+    raise InputError(
+        None, f"content-type {ctype!r}; send application/json or {SAFETENSORS}", 415, "unsupported_media_type"
+    )
+
+
+def _init_worker(info: ModelInfo, settings: Settings) -> None:
+    global _worker
+    _worker = (info, settings)
+
+
+def _in_worker(fn: Callable, args: tuple):
+    info, settings = _worker
+    return fn(*args, info=info, settings=settings)
+
+
+class Decoder:
+    """Runs a decoder on a body: in this process for small bodies, else in a worker process. At
+    most max_decode_queue large bodies wait or decode at once (each holds up to max_body_bytes);
+    beyond that the request is refused with 429."""
+
+    def __init__(self, info: ModelInfo, settings: Settings):
+        self.info, self.settings = info, settings
+        self.pending = 0
+        self.pool = self._start()
+
+    def _start(self) -> ProcessPoolExecutor:
+        # spawn: forking a process that runs onnxruntime threads is unsafe.
+        return ProcessPoolExecutor(
+            self.settings.decode_workers,
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=_init_worker,
+            initargs=(self.info, self.settings),
+        )
+
+    def warm_up(self) -> None:
+        """Starts every worker now (each submit while the others are busy starts one), so the first
+        large request does not pay for interpreter start-up."""
+        for future in [self.pool.submit(os.getpid) for _ in range(self.settings.decode_workers)]:
+            future.result(timeout=120)
+
+    async def run(self, fn: Callable[..., T], body: bytes, *args) -> T:
+        if len(body) <= self.settings.inline_decode_bytes:
+            return fn(body, *args, info=self.info, settings=self.settings)
+        if self.pending >= self.settings.max_decode_queue:
+            raise ServiceError(
+                429, "overloaded", f"{self.pending} large bodies are already decoding", retry_after=1
+            )
+        self.pending += 1
+        try:
+            return await asyncio.wrap_future(self.pool.submit(_in_worker, fn, (body, *args)))
+        except BrokenProcessPool:
+            # A worker died (killed for memory, say): every decode in flight fails; start afresh.
+            log.error("a decode worker died; restarting the decode pool")
+            self.pool.shutdown(wait=False, cancel_futures=True)
+            self.pool = self._start()
+            raise
+        finally:
+            self.pending -= 1
+
+    def close(self) -> None:
+        self.pool.shutdown(wait=True, cancel_futures=True)
