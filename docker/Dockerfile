@@ -19,7 +19,8 @@ COPY exporter ./exporter
 COPY service ./service
 # The root distribution's runtime dependencies only (fastapi, uvicorn, pydantic, onnxruntime,
 # numpy, prometheus-client, pillow); the shipped default model comes in as package data.
-RUN pip install . && useradd --system --uid 10001 --home /app vadv2
+# pip builds in the tree: drop its build/ copy of the package (and the model files) in the same layer.
+RUN pip install . && rm -rf build *.egg-info && useradd --system --uid 10001 --home /app vadv2
 USER vadv2
 # Mount another model directory here and set VADV2_MODEL_DIR=/models/<name>/<version>.
 VOLUME ["/models"]
@@ -37,7 +38,7 @@ COPY models ./models
 COPY exporter ./exporter
 COPY service ./service
 RUN pip install --extra-index-url https://download.pytorch.org/whl/cpu ".[train,export]" \
-    && useradd --system --uid 10001 --home /app vadv2
+    && rm -rf build *.egg-info && useradd --system --uid 10001 --home /app vadv2
 USER vadv2
 VOLUME ["/data", "/runs"]
 ENTRYPOINT ["vadv2-train"]
@@ -50,5 +51,5 @@ COPY --chown=ray pyproject.toml README.md ./
 COPY --chown=ray models ./models
 COPY --chown=ray exporter ./exporter
 COPY --chown=ray service ./service
-RUN pip install --no-cache-dir ".[ray]"
+RUN pip install --no-cache-dir ".[ray]" && rm -rf build *.egg-info
 EXPOSE 8000

@@ -66,7 +66,9 @@ if ! err=$(pm info 2>&1 >/dev/null); then skip "podman cannot run here: $(echo "
 
 # ---- the base image ---------------------------------------------------------------------------
 if ! pm image exists "$BASE"; then
-    hook='chroot "$1" python3 -m venv /opt/python && rm -rf "$1"/var/lib/apt/lists/* "$1"/var/cache/apt/*.bin'
+    # Like python:3.11-slim: no documentation, manual pages or translations.
+    hook='chroot "$1" python3 -m venv /opt/python && rm -rf "$1"/var/lib/apt/lists/* "$1"/var/cache/apt/*.bin \
+        "$1"/usr/share/doc/* "$1"/usr/share/man/* "$1"/usr/share/info/* "$1"/usr/share/locale/*'
     say "building $BASE (Debian bookworm, python3, venv at /opt/python)"
     if command -v mmdebstrap >/dev/null; then
         mmdebstrap --variant=minbase --include=python3,python3-venv,ca-certificates \
@@ -260,7 +262,9 @@ if want ray; then
     build ray "$IMAGE" --build-arg RAY_IMAGE="$RAY_BASE"
     pm rm -f vadv2-test-ray >/dev/null 2>&1 || true
     start=$(date +%s.%N)
-    pm run -d --name vadv2-test-ray --network host --shm-size=1g "$IMAGE" \
+    # `serve run` shuts Serve down on Ctrl-C (SIGINT); SIGTERM kills it with code 15. Under
+    # KubeRay the image has no such process: KubeRay runs `ray start --block` itself.
+    pm run -d --name vadv2-test-ray --network host --shm-size=1g --stop-signal SIGINT "$IMAGE" \
         serve run vadv2.service.ray_serve:app_builder num_replicas=1 threads=1 >/dev/null 2>>"$WORK/podman.log"
     "${PROBE[@]}" ready "http://127.0.0.1:$RAY_PORT/readyz" 300 >/dev/null ||
         fail "ray serve not ready: $(pm logs vadv2-test-ray 2>&1 | tail -5)"
