@@ -21,6 +21,7 @@ from .protocol import (
     MAX_COORD_M,
     MAX_INPUT_ABS,
     MAX_TOKENS_PER_GROUP,
+    B64Tensor,
     Confidence,
     Decision,
     ModelRef,
@@ -74,6 +75,8 @@ class PlanJob:
 def parse_array(
     name: str, value: Any, dtype: str, ndim: int, max_elements: int = 1 << 24, max_abs: float | None = None
 ) -> np.ndarray:
+    if isinstance(value, B64Tensor):  # validated by pydantic; decoded (and shape-checked) here
+        value = value.model_dump()
     try:
         arr = value if isinstance(value, np.ndarray) else from_json_value(name, value, dtype, max_elements)
     except TensorError as exc:

@@ -248,7 +248,23 @@ def test_openapi_documents_plan_and_errors(live_server):
     assert "application/x-safetensors" in plan["requestBody"]["content"]
     # Every reference resolves.
     refs = set(re.findall(r'"#/components/schemas/([^"]+)"', json.dumps(spec)))
-    assert {"PlanRequest", "SceneGroupInput", "V2InferRequest"} <= refs <= set(spec["components"]["schemas"])
+    schemas = spec["components"]["schemas"]
+    assert {
+        "PlanBody",
+        "ScenePlanRequest",
+        "ImagePlanRequest",
+        "SceneGroupInput",
+        "B64Tensor",
+        "V2InferRequest",
+    } <= refs
+    assert refs <= set(schemas)
+    # The two input forms are exclusive, and the served model's dimensions are in the document.
+    assert len(schemas["PlanBody"]["oneOf"]) == 2
+    info = httpx.get(live_server.url + "/model").json()
+    scene = schemas["ScenePlanRequest"]["properties"]["scene"]["anyOf"][0]
+    assert scene["required"] == [g["name"] for g in info["scene_groups"]]
+    row = schemas["SceneGroupInput"]["properties"]["tokens"]["anyOf"][0]["items"]
+    assert row["minItems"] == row["maxItems"] == info["scene_groups"][0]["d_model"]
 
 
 def test_overload_gets_429_with_retry_after_and_deadlines_504(tiny_model_dir):
