@@ -8,6 +8,9 @@ IDM + MOBIL, the same driver that produced the demonstrations.
 
 Policies, all on the same seeds:
     expert          IDM + MOBIL drives throughout (the reference; also the route each seed measures)
+    oracle          at every planning step, the expert's trajectory from the *current* state (a copy
+                    of the road stepped 3 s), followed like any learned plan: proof that the loop
+                    scores a perfect planner, and the DAgger labeller
     deterministic   the regression baseline's single trajectory (PyTorch checkpoint, --baseline)
     vadv2           the top-1 of the distribution
     vadv2-switch    below the confidence threshold the rule-based planner drives that step
@@ -18,7 +21,9 @@ The first image_history - 1 steps are driven by the expert in every policy: the 
 full frame history, as in training. Metrics follow CARLA's leaderboard in spirit: route completion
 RC = (progress made on the road) / (the expert's progress on the same seed), capped at 1; the
 infraction score multiplies 0.60 per collision (CARLA's vehicle-collision penalty; highway-env ends
-the episode at a crash); driving score DS = RC x IS.
+the episode at a crash) and 0.65 per excursion off the road (CARLA's penalty for hitting the
+static layout, which is what leaving a real road means; NAVSIM's drivable-area compliance zeroes
+the score instead); driving score DS = RC x IS. Rates carry 95 % Wilson intervals.
 """
 
 from __future__ import annotations
@@ -27,6 +32,8 @@ import functools
 import json
 import logging
 import math
+import multiprocessing
+import signal
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -39,10 +46,13 @@ from .config import VADv2Config
 
 log = logging.getLogger("vadv2.eval")
 
-POLICIES = ("expert", "deterministic", "vadv2", "vadv2-switch", "vadv2-filter")
+POLICIES = ("expert", "oracle", "deterministic", "vadv2", "vadv2-switch", "vadv2-filter")
+# The oracle perturbed now and then: a data-collection driver (vadv2-data --driver dart), not scored.
+DRIVERS = (*POLICIES, "dart")
 # vadv2-data uses train 0+, val 1,000,000+, test 2,000,000+: closed loop gets ranges of its own.
 SEED_BASE = {"val": 3_000_000, "test": 4_000_000}
 COLLISION_PENALTY = 0.60
+OFFROAD_PENALTY = 0.65  # per excursion off the road
 LOOKAHEAD_S = 1.0  # pure pursuit aims at where the plan is this far ahead in time
 SPEED_LOOKAHEAD_S = 0.5  # the speed loop tracks the plan's speed this far ahead
 SPEED_GAIN = 2.0  # 1/s: acceleration per m/s of speed error
@@ -207,6 +217,8 @@ def _loop_ego_class():
             self.scoring = False  # metrics count from the first planning step (after the warm-up)
             self.progress = 0.0  # m along the lanes, on the road
             self.offroad_s = 0.0
+            self.offroad_events = 0  # separate excursions off the road (each is an infraction)
+            self.was_on_road = True
             self.trace: list[tuple[float, float, float]] = []  # (t, speed, heading) per step
 
         def follow(self, plan: np.ndarray | None) -> None:
@@ -219,6 +231,11 @@ def _loop_ego_class():
         def act(self, action=None):
             if self.plan is None or self.crashed:
                 return super().act()
+            # MOBIL keeps deciding while a plan is followed, else its lane-change intent goes
+            # stale and the oracle (a copy of this vehicle) would plan from an old decision.
+            self.follow_road()
+            if self.enable_lane_change:
+                self.change_lane_policy()
             Vehicle.act(self, pursue(self.position, self.heading, self.speed, self.LENGTH, self.plan,
                                      self.clock - self.plan_start))  # fmt: skip
 
@@ -233,7 +250,9 @@ def _loop_ego_class():
                     lane.local_coordinates(self.position)[0] - lane.local_coordinates(before)[0]
                 )
             else:
+                self.offroad_events += self.was_on_road
                 self.offroad_s += dt
+            self.was_on_road = self.on_road
             self.trace.append((self.clock, float(self.speed), float(self.heading)))
 
     return LoopEgo
@@ -252,6 +271,7 @@ class Episode:
     crash_time_s: float | None
     crash_partner_xy: list[float] | None  # where the vehicle we hit was, ego frame (x forward, y left), m
     offroad_s: float
+    offroad_events: int  # separate excursions off the road
     progress_m: float
     duration_s: float
     planning_steps: int
@@ -303,11 +323,40 @@ def get_planner(policy: str, settings: LoopSettings):
     return _PLANNERS[key]
 
 
+class Perturber:
+    """DART-style noise on the oracle: now and then, for 1-3 planning steps, the car follows the
+    oracle's plan shifted sideways and stretched in speed, so it visits off-centre, off-heading
+    and off-speed states; the oracle's labels from those states teach the way back."""
+
+    RATE = 0.2  # chance per planning step that a perturbation starts
+    MAX_OFFSET = 2.5  # m, lateral shift reached at the last waypoint
+    SPEED_SCALE = (0.8, 1.2)
+
+    def __init__(self, rng: np.random.Generator):
+        self.rng, self.left, self.offset, self.scale = rng, 0, 0.0, 1.0
+
+    def __call__(self, trajectory: np.ndarray) -> np.ndarray:
+        if self.left == 0 and self.rng.random() < self.RATE:
+            self.left = int(self.rng.integers(1, 4))
+            self.offset = float(self.rng.uniform(-self.MAX_OFFSET, self.MAX_OFFSET))
+            self.scale = float(self.rng.uniform(*self.SPEED_SCALE))
+        if self.left == 0:
+            return trajectory
+        self.left -= 1
+        out = trajectory.copy()
+        out[:, 1] += self.offset * np.linspace(1.0, len(out), len(out)) / len(out)  # (T,) ramp
+        out[:, 0] *= self.scale
+        return out
+
+
 def run_episode(
     policy: str, threshold: float, scene: str, seed: int, settings: LoopSettings, config: VADv2Config,
-    recorder: list | None = None,
+    recorder: list | None = None, labeller=None,
 ) -> Episode:  # fmt: skip
-    """One episode. With `recorder`, each planning step's rendered frame and proposals are appended."""
+    """One episode. With `recorder`, each planning step's rendered frame and proposals are appended.
+    With `labeller`, it is called at every planning step before the car moves, as
+    labeller(env, frames, oracle) with the frames so far and the oracle's `expert_plan` from the
+    current state (the DAgger collector records visited states this way)."""
     from .data import highway as hw
 
     env = hw.make_env(
@@ -318,7 +367,8 @@ def run_episode(
     ego = hw.install_expert(env, rng, cls=_loop_ego_class())
     base = env.unwrapped
     base.observation_type.observe()  # re-render with the new ego as observer, as vadv2-data does
-    planner = None if policy == "expert" else get_planner(policy, settings)
+    planner = None if policy in ("expert", "oracle", "dart") else get_planner(policy, settings)
+    perturb = Perturber(np.random.default_rng([seed, 1])) if policy == "dart" else None
     frames, latency = [], []
     steps = fallbacks = 0
     done = False
@@ -327,11 +377,21 @@ def run_episode(
         frames.append(hw.frames_to_sensor(base.observation_type.obs)[-1].copy())
         proposal = None
         ego.scoring = len(frames) >= config.image_history
+        if ego.scoring and (labeller is not None or policy in ("oracle", "dart")):
+            start = time.perf_counter()
+            oracle = hw.expert_plan(env, config.num_waypoints, config.dt)
+            oracle_ms = (time.perf_counter() - start) * 1000.0
+            if labeller is not None:
+                labeller(env, frames, oracle)
+            if policy != "expert" and planner is None:
+                plan = oracle[0] if perturb is None else perturb(oracle[0])
+                proposal = Proposal(plan[None], np.ones(1, np.float32), 1.0, False, oracle_ms)
         if planner is not None and ego.scoring:
             proposal = planner.plan(
                 np.stack(frames[-config.image_history :]), hw.ego_state(ego), 0,  # 0: follow_lane
                 threshold if policy == "vadv2-switch" else 0.0, policy == "vadv2-filter",
             )  # fmt: skip
+        if proposal is not None:
             steps += 1
             fallbacks += proposal.fallback
             latency.append(proposal.latency_ms)
@@ -344,13 +404,15 @@ def run_episode(
         if recorder is not None:
             recorder.append(_snapshot(env, ego, proposal, config.dt))
         _, _, terminated, truncated, _ = env.step(None)
-        done = terminated or truncated or ego.crashed
+        # merge-v0 has no step cap and ignores `duration`: the loop enforces it for every env.
+        done = terminated or truncated or ego.crashed or ego.clock >= settings.duration - 1e-6
     partner = _crash_partner(env, ego) if ego.crashed else None
     env.close()
     jerk, lat_mean, lat_p95 = comfort(ego.trace)
     return Episode(
         policy=policy, threshold=threshold, scene=scene, seed=seed, crashed=bool(ego.crashed),
-        crash_time_s=round(ego.clock, 2) if ego.crashed else None, crash_partner_xy=partner, offroad_s=round(ego.offroad_s, 2),
+        crash_time_s=round(ego.clock, 2) if ego.crashed else None, crash_partner_xy=partner,
+        offroad_s=round(ego.offroad_s, 2), offroad_events=ego.offroad_events,
         progress_m=round(ego.progress, 2), duration_s=round(ego.clock, 2), planning_steps=steps,
         fallback_steps=int(fallbacks), mean_abs_jerk=jerk, mean_abs_lat_accel=lat_mean, p95_abs_lat_accel=lat_p95,
         latency_ms=[round(x, 2) for x in latency],
@@ -380,29 +442,47 @@ def _episode_job(args: tuple) -> dict:
 # ------------------------------------------------------------------------------------------- metrics
 
 
+def wilson(successes: int, n: int, z: float = 1.96) -> list[float]:
+    """95 % Wilson score interval of a rate: sound at 0 and 1 too, where the normal one collapses."""
+    if n == 0:
+        return [0.0, 1.0]
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return [round(max(centre - half, 0.0), 4), round(min(centre + half, 1.0), 4)]
+
+
+def infraction_score(e: dict) -> float:
+    return COLLISION_PENALTY ** int(e["crashed"]) * OFFROAD_PENALTY ** e["offroad_events"]
+
+
 def summarize(episodes: list[dict], reference: dict[tuple[str, int], float]) -> dict:
     """Aggregate one policy's episodes. `reference`: (scene, seed) -> the expert's progress."""
-    rc, ds = [], []
-    for e in episodes:
-        ref = max(reference.get((e["scene"], e["seed"]), e["progress_m"]), 1.0)
-        r = min(e["progress_m"] / ref, 1.0)
-        rc.append(r)
-        ds.append(r * (COLLISION_PENALTY if e["crashed"] else 1.0))
+    rc = [
+        min(e["progress_m"] / max(reference.get((e["scene"], e["seed"]), e["progress_m"]), 1.0), 1.0)
+        for e in episodes
+    ]
+    score = [infraction_score(e) for e in episodes]
     km = sum(e["progress_m"] for e in episodes) / 1000.0
+    n = len(episodes)
     crashes = sum(e["crashed"] for e in episodes)
+    offroad = sum(e["offroad_s"] > 0 for e in episodes)
     steps = sum(e["planning_steps"] for e in episodes)
     lat = np.array([x for e in episodes for x in e["latency_ms"]])
     return {
-        "episodes": len(episodes),
-        "collision_rate": crashes / len(episodes),
+        "episodes": n,
+        "collision_rate": crashes / n,
+        "collision_rate_ci95": wilson(crashes, n),
         "collisions_per_km": crashes / km if km else None,
-        "offroad_rate": sum(e["offroad_s"] > 0 for e in episodes) / len(episodes),
+        "offroad_rate": offroad / n,
+        "offroad_rate_ci95": wilson(offroad, n),
+        "offroad_events_per_km": sum(e["offroad_events"] for e in episodes) / km if km else None,
         "offroad_s_per_km": sum(e["offroad_s"] for e in episodes) / km if km else None,
         "progress_m": float(np.mean([e["progress_m"] for e in episodes])),
         "km": km,
         "route_completion": float(np.mean(rc)),
-        "infraction_score": float(np.mean([COLLISION_PENALTY if e["crashed"] else 1.0 for e in episodes])),
-        "driving_score": float(np.mean(ds)),
+        "infraction_score": float(np.mean(score)),
+        "driving_score": float(np.mean(np.array(rc) * np.array(score))),
         "mean_abs_jerk": float(np.mean([e["mean_abs_jerk"] for e in episodes])),
         "mean_abs_lat_accel": float(np.mean([e["mean_abs_lat_accel"] for e in episodes])),
         "p95_abs_lat_accel": float(np.mean([e["p95_abs_lat_accel"] for e in episodes])),
@@ -412,7 +492,7 @@ def summarize(episodes: list[dict], reference: dict[tuple[str, int], float]) -> 
     }
 
 
-def recommend_threshold(study: list[dict], max_fallback: float = 0.20) -> float | None:
+def recommend_threshold(study: list[dict], max_fallback: float = 0.10) -> float | None:
     """The threshold with the fewest collisions among those handing at most `max_fallback` of the
     steps to the rule-based planner (ties: the higher driving score). Run it on the val split:
     choosing on test seeds would tune on them."""
@@ -423,22 +503,29 @@ def recommend_threshold(study: list[dict], max_fallback: float = 0.20) -> float 
 
 
 def targets(policies: dict) -> dict:
-    """The issue's targets, checked where the policies they compare were run."""
+    """Issue 12's targets, checked where the policies they compare were run."""
     out = {}
-    ex, sw, top1, det = (policies.get(k) for k in ("expert", "vadv2-switch", "vadv2", "deterministic"))
-    if ex and sw:
-        out["switch_collisions_not_above_expert"] = sw["collision_rate"] <= ex["collision_rate"]
-        out["switch_progress_at_least_95pct_of_expert"] = sw["progress_m"] >= 0.95 * ex["progress_m"]
+    ex, orc, sw, top1, det = (
+        policies.get(k) for k in ("expert", "oracle", "vadv2-switch", "vadv2", "deterministic")
+    )
+    if ex and orc:
+        out["oracle_no_collision_no_offroad_progress_ge_97pct"] = (
+            orc["collision_rate"] == 0
+            and orc["offroad_rate"] == 0
+            and orc["progress_m"] >= 0.97 * ex["progress_m"]
+        )
+    if top1:
+        out["vadv2_collisions_le_5pct"] = top1["collision_rate"] <= 0.05
+        out["vadv2_offroad_le_5pct"] = top1["offroad_rate"] <= 0.05
+        out["vadv2_rc_ge_0.90"] = top1["route_completion"] >= 0.90
     if top1 and det:
-        out["vadv2_driving_score_at_least_1.14x_deterministic"] = (
+        out["vadv2_driving_score_ge_1.14x_deterministic"] = (
             top1["driving_score"] >= 1.14 * det["driving_score"]
         )
-    if top1 and sw:
-        # None when top-1 never collided: there is nothing for switching to lower.
-        out["switch_lowers_collisions_at_fallback_le_20pct"] = (
-            None if top1["collision_rate"] == 0
-            else sw["collision_rate"] < top1["collision_rate"] and sw["fallback_rate"] <= 0.20
-        )  # fmt: skip
+    if sw:
+        out["switch_collisions_le_2pct_at_fallback_le_10pct"] = (
+            sw["collision_rate"] <= 0.02 and sw["fallback_rate"] <= 0.10
+        )
     return out
 
 
@@ -488,6 +575,7 @@ ROWS = (
     ("collision_rate", "collisions / episode", "{:.1%}"),
     ("collisions_per_km", "collisions / km", "{:.3f}"),
     ("offroad_rate", "off-road episodes", "{:.1%}"),
+    ("offroad_events_per_km", "off-road excursions / km", "{:.3f}"),
     ("progress_m", "progress (m)", "{:.0f}"),
     ("route_completion", "RC", "{:.3f}"),
     ("infraction_score", "IS", "{:.3f}"),
@@ -501,15 +589,19 @@ ROWS = (
 
 
 def markdown(report: dict) -> str:
-    def fmt(v, f):
-        return "-" if v is None else f.format(v)
+    def fmt(m, k, f):
+        v = m[k]
+        if v is None:
+            return "-"
+        ci = m.get(f"{k}_ci95")  # rates carry their 95 % interval
+        return f.format(v) + (f" [{ci[0]:.0%}, {ci[1]:.0%}]" if ci else "")
 
     pols = report["policies"]
     lines = ["| policy | episodes | " + " | ".join(label for _, label, _ in ROWS) + " |",
              "| --- | --- |" + " --- |" * len(ROWS)]  # fmt: skip
     for name, m in pols.items():
         label = f"{name} (threshold {report['threshold']:g})" if name == "vadv2-switch" else name
-        lines.append(f"| {label} | {m['episodes']} | " + " | ".join(fmt(m[k], f) for k, _, f in ROWS) + " |")
+        lines.append(f"| {label} | {m['episodes']} | " + " | ".join(fmt(m, k, f) for k, _, f in ROWS) + " |")
     if report.get("threshold_study"):
         lines += ["", "Threshold study (vadv2-switch):", "",
                   "| threshold | collision rate | fallback rate | progress (m) | DS |", "| --- | --- | --- | --- | --- |"]  # fmt: skip
@@ -517,7 +609,7 @@ def markdown(report: dict) -> str:
             lines.append(f"| {row['threshold']:.3f} | {row['collision_rate']:.1%} | {row['fallback_rate']:.1%} | "
                          f"{row['progress_m']:.0f} | {row['driving_score']:.3f} |")  # fmt: skip
         rec = report.get("recommended_threshold")
-        lines += ["", f"Fewest collisions at <= 20 % fallback: threshold {'none' if rec is None else rec}"]
+        lines += ["", f"Fewest collisions at <= 10 % fallback: threshold {'none' if rec is None else rec}"]
     return "\n".join(lines) + "\n"
 
 
@@ -557,7 +649,12 @@ def plot(path: Path, report: dict) -> None:
 # ----------------------------------------------------------------------------------------------- CLI
 
 
+def _exit_on_sigterm(signum, frame):
+    raise SystemExit(128 + signum)
+
+
 def run(args) -> int:
+    signal.signal(signal.SIGTERM, _exit_on_sigterm)
     policies = args.policies.split(",")
     unknown = [p for p in policies if p not in POLICIES]
     if unknown:
@@ -607,10 +704,19 @@ def run(args) -> int:
                 results.append(_episode_job(job))
                 _progress(i, len(jobs), results[-1], start)
         else:
-            with ProcessPoolExecutor(args.workers) as pool:
+            pool = ProcessPoolExecutor(args.workers)
+            try:
                 for i, res in enumerate(pool.map(_episode_job, jobs), 1):
                     results.append(res)
                     _progress(i, len(jobs), res, start)
+            except BaseException:
+                # SIGTERM or Ctrl-C: queued episodes are dropped and running ones stopped now,
+                # not after the whole queue drained.
+                pool.shutdown(wait=False, cancel_futures=True)
+                for child in multiprocessing.active_children():
+                    child.terminate()
+                raise
+            pool.shutdown()
     except (ValueError, OSError) as exc:
         print(f"vadv2-eval: error: {exc}", file=sys.stderr)
         return 2

@@ -28,7 +28,7 @@ from tqdm import tqdm
 
 from .checkpoint import load_checkpoint, save_checkpoint
 from .config import VADv2Config, tiny_config
-from .data.dataset import BatchMaker, DemoSplit, compute_targets, load_split
+from .data.dataset import BatchMaker, DemoSplit, compute_targets, data_folders, load_split
 from .features import FeatureSpec
 from .losses import sample_vocab_subset, vadv2_loss
 from .metrics import collision_at, l2_at
@@ -43,7 +43,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         prog="vadv2-train",
         description="Train VADv2 (or the deterministic baseline) on vadv2-data demonstrations.",
     )
-    p.add_argument("--data", default="data/demos", help="folder written by vadv2-data (default data/demos)")
+    p.add_argument(
+        "--data", default="data/demos",
+        help="vadv2-data folder, or several comma-separated (demonstrations + recovery rounds) (default data/demos)",
+    )  # fmt: skip
     p.add_argument("--out", default="runs/vadv2", help="run folder for checkpoints, vocabulary and logs")
     p.add_argument(
         "--planner",
@@ -210,9 +213,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
     config = tiny_config() if args.tiny else VADv2Config()
-    config = config.replace(
-        planner=args.planner, **({"vocab_size": args.vocab_size} if args.vocab_size else {})
-    )
+    overrides = {"vocab_size": args.vocab_size, "train_vocab_subset": args.train_vocab_subset}
+    config = config.replace(planner=args.planner, **{k: v for k, v in overrides.items() if v is not None})
     spec = FeatureSpec.from_config(config)
     if train.frames.shape[1:] != (config.image_height, config.image_width):
         print(f"vadv2-train: error: data frames are {train.frames.shape[1:]}, the config expects "  # noqa: T201
@@ -312,9 +314,10 @@ def main(argv: list[str] | None = None) -> int:
             log.info("epoch %d: %s", epoch, json.dumps({k: round(v, 4) for k, v in metrics.items()}))
             provenance = {
                 "data": str(args.data),
-                "data_manifest_sha256": hashlib.sha256(
-                    (Path(args.data) / "manifest.json").read_bytes()
-                ).hexdigest(),
+                "data_manifest_sha256": {
+                    str(f): hashlib.sha256((f / "manifest.json").read_bytes()).hexdigest()
+                    for f in data_folders(args.data)
+                },
                 "seed": args.seed,
                 "args": vars(args),
                 "world_size": world,

@@ -43,22 +43,28 @@ class DemoSplit:
         return DemoSplit(self.frames, {k: v[index] for k, v in self.arrays.items()})
 
 
-def load_split(folder: str | Path, split: str) -> DemoSplit:
-    folder = Path(folder)
-    manifest_path = folder / "manifest.json"
-    if not manifest_path.exists():
-        raise FileNotFoundError(f"{manifest_path} not found: run vadv2-data first")
-    manifest = json.loads(manifest_path.read_text())
-    names = sorted(n for n, s in manifest["shards"].items() if s["split"] == split and s["path"])
-    if not names:
-        raise ValueError(f"no {split!r} shards in {folder}")
+def data_folders(data: str | Path) -> list[Path]:
+    """`--data` names one vadv2-data folder or several, comma-separated (demonstrations plus
+    DAgger / DART recovery rounds are aggregated this way)."""
+    return [Path(f) for f in str(data).split(",") if f]
+
+
+def load_split(data: str | Path, split: str) -> DemoSplit:
+    """One split from every folder of `data` that has it, concatenated."""
     frames, arrays, offset = [], {k: [] for k in (*SAMPLE_KEYS, "episode_seed", "scene")}, 0
-    for name in names:
-        with np.load(folder / name, allow_pickle=False) as shard:
-            for k in arrays:
-                arrays[k].append(shard[k] + offset if k == "frame_index" else shard[k])
-            frames.append(shard["frames"])
-            offset += len(shard["frames"])
+    for folder in data_folders(data):
+        manifest_path = folder / "manifest.json"
+        if not manifest_path.exists():
+            raise FileNotFoundError(f"{manifest_path} not found: run vadv2-data first")
+        manifest = json.loads(manifest_path.read_text())
+        for name in sorted(n for n, s in manifest["shards"].items() if s["split"] == split and s["path"]):
+            with np.load(folder / name, allow_pickle=False) as shard:
+                for k in arrays:
+                    arrays[k].append(shard[k] + offset if k == "frame_index" else shard[k])
+                frames.append(shard["frames"])
+                offset += len(shard["frames"])
+    if not frames:
+        raise ValueError(f"no {split!r} shards in {data}")
     return DemoSplit(np.concatenate(frames), {k: np.concatenate(v) for k, v in arrays.items()})
 
 

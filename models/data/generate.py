@@ -24,11 +24,14 @@ from ..config import VADv2Config
 log = logging.getLogger(__name__)
 
 SPLIT_SEED_BASE = {"train": 0, "val": 1_000_000, "test": 2_000_000}
+SPLIT_SPAN = 1_000_000  # seeds per split
 SHARD_EPISODES = 10
 
 
-def split_seeds(split: str, episodes: int) -> list[int]:
-    return [SPLIT_SEED_BASE[split] + i for i in range(episodes)]
+def split_seeds(split: str, episodes: int, offset: int = 0) -> list[int]:
+    if offset < 0 or offset + episodes > SPLIT_SPAN:
+        raise ValueError(f"seeds {offset}..{offset + episodes} leave the split's range of {SPLIT_SPAN}")
+    return [SPLIT_SEED_BASE[split] + offset + i for i in range(episodes)]
 
 
 def run_episode(scene: str, seed: int, config: VADv2Config, duration: float) -> dict | None:
@@ -104,11 +107,17 @@ def write_shard(path: Path, episodes: list[tuple[str, int, dict]]) -> int:
     return sum(len(ep["frame_index"]) for _, _, ep in episodes)
 
 
-def _shard_job(path: str, jobs: list[tuple[str, int]], config_dict: dict, duration: float) -> dict:
+def _shard_job(path: str, jobs: list[tuple[str, int]], config_dict: dict, duration: float, driver: str, planner_dir: str | None) -> dict:
     config = VADv2Config.from_dict(config_dict)
     kept, crashed = [], []
     for scene, seed in jobs:
-        ep = run_episode(scene, seed, config, duration)
+        if driver == "expert":
+            ep = run_episode(scene, seed, config, duration)
+        else:
+            from ..closed_loop import LoopSettings
+            from ..dagger import collect_episode
+
+            ep = collect_episode(driver, scene, seed, LoopSettings(duration, {}, f"dir:{planner_dir}", None, 1), config)
         if ep is None:
             crashed.append([scene, seed])
         else:
@@ -132,6 +141,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--duration", type=float, default=30.0, help="episode length in seconds (default 30)")
     parser.add_argument("--workers", type=int, default=2, help="worker processes (default 2: both cores)")
     parser.add_argument("--tiny", action="store_true", help="use the tiny test model's sensor size")
+    parser.add_argument(
+        "--driver", default="expert", choices=("expert", "vadv2", "dart"),
+        help="who drives: the expert (demonstrations, labelled by what it then drove), or recovery data labelled "
+        "by the oracle from every visited state: vadv2 (DAgger: the learned planner of --planner-dir drives) or "
+        "dart (the oracle with perturbations) (default expert)",
+    )  # fmt: skip
+    parser.add_argument("--planner-dir", help="exported model directory that drives with --driver vadv2 (default: the shipped one)")
+    parser.add_argument(
+        "--seed-offset", type=int, default=0,
+        help="added to every split's seeds, so recovery rounds visit episodes of their own (default 0)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     from ..config import tiny_config
@@ -143,13 +163,18 @@ def main(argv: list[str] | None = None) -> int:
         print(f"vadv2-data: error: unknown scenes {unknown}; choose from {sorted(SCENES)}", file=sys.stderr)  # noqa: T201
         return 2
     config = tiny_config() if args.tiny else VADv2Config()
+    planner_dir = None
+    if args.driver == "vadv2":
+        from vadv2.service.settings import default_model_dir
+
+        planner_dir = str(args.planner_dir or default_model_dir())
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     counts = {"train": args.train_episodes, "val": args.val_episodes, "test": args.test_episodes}
     jobs = []
     for split, n in counts.items():
         # Scene families take turns, so every split holds every family.
-        episodes = [(scenes[i % len(scenes)], seed) for i, seed in enumerate(split_seeds(split, n))]
+        episodes = [(scenes[i % len(scenes)], seed) for i, seed in enumerate(split_seeds(split, n, args.seed_offset))]
         for k in range(0, len(episodes), SHARD_EPISODES):
             jobs.append((split, str(out / f"{split}-{k // SHARD_EPISODES:05d}.npz"), episodes[k : k + SHARD_EPISODES]))
     manifest_path = out / "manifest.json"
@@ -158,7 +183,7 @@ def main(argv: list[str] | None = None) -> int:
     log.info("%d shards (%d already done), %d workers", len(jobs), len(jobs) - len(todo), args.workers)
     start = time.time()
     with ProcessPoolExecutor(args.workers) as pool:
-        futures = {pool.submit(_shard_job, path, eps, config.to_dict(), args.duration): (split, path) for split, path, eps in todo}
+        futures = {pool.submit(_shard_job, path, eps, config.to_dict(), args.duration, args.driver, planner_dir): (split, path) for split, path, eps in todo}
         for done, fut in enumerate(as_completed(futures), 1):
             split, path = futures[fut]
             result = fut.result()
@@ -174,6 +199,9 @@ def main(argv: list[str] | None = None) -> int:
             "duration_s": args.duration,
             "split_seed_base": SPLIT_SEED_BASE,
             "episodes": counts,
+            "driver": args.driver,
+            "planner_dir": planner_dir,
+            "seed_offset": args.seed_offset,
         }
     )
     manifest_path.write_text(json.dumps(manifest, indent=1))
@@ -183,7 +211,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _default_scenes() -> list[str]:
-    return ["highway-2lane", "highway-3lane", "highway-4lane", "highway-sparse", "merge"]
+    from .highway import SCENES
+
+    return list(SCENES)
 
 
 if __name__ == "__main__":

@@ -18,6 +18,9 @@ import numpy as np
 if os.environ.get("SDL_VIDEODRIVER", "dummy") == "dummy":
     os.environ["SDL_VIDEODRIVER"] = "offscreen"
 os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+# SDL turns SIGINT / SIGTERM into quit events nobody reads: a process rendering the sensor would
+# ignore both.
+os.environ.setdefault("SDL_NO_SIGNAL_HANDLERS", "1")
 
 import gymnasium as gym  # noqa: E402
 import highway_env  # noqa: E402,F401  (registers the environments)
@@ -45,11 +48,19 @@ SCENES: dict[str, tuple[str, dict]] = {
     "highway-4lane": ("highway-fast-v0", {"lanes_count": 4, "vehicles_count": 25, "vehicles_density": 1.5}),
     "highway-sparse": ("highway-fast-v0", {"lanes_count": 3, "vehicles_count": 12, "vehicles_density": 0.7}),
     "merge": ("merge-v0", {}),
+    # Wider roads and denser traffic; highway-v0 (unlike highway-fast-v0) lets other cars crash
+    # into each other, so the ego meets braking and blocked lanes too.
+    "highway-5lane": ("highway-fast-v0", {"lanes_count": 5, "vehicles_count": 40, "vehicles_density": 1.5}),
+    "highway-dense": ("highway-v0", {"lanes_count": 3, "vehicles_count": 50, "vehicles_density": 2.0}),
 }
 
 
 def make_env(
-    scene: str, config: VADv2Config, duration: float = 30.0, extra: dict | None = None, render_mode: str | None = None
+    scene: str,
+    config: VADv2Config,
+    duration: float = 30.0,
+    extra: dict | None = None,
+    render_mode: str | None = None,
 ) -> gym.Env:
     """An environment whose observation is the model's sensor: a stack of ego-centred grayscale
     frames, (history, W, H) as highway-env returns it (see `frames_to_sensor`). `scene` is one of
@@ -127,16 +138,25 @@ class Snapshot:
     width: float
 
 
+def snapshot(v: Vehicle) -> Snapshot:
+    return Snapshot(
+        np.array(v.position, dtype=np.float64),
+        float(v.heading),
+        float(v.speed),
+        float(v.LENGTH),
+        float(v.WIDTH),
+    )
+
+
 def snapshot_vehicles(env: gym.Env) -> dict[int, Snapshot]:
-    return {
-        id(v): Snapshot(np.array(v.position, dtype=np.float64), float(v.heading), float(v.speed), float(v.LENGTH), float(v.WIDTH))
-        for v in env.unwrapped.road.vehicles
-    }
+    return {id(v): snapshot(v) for v in env.unwrapped.road.vehicles}
 
 
 def nearby_agents(env: gym.Env) -> list[int]:
     base = env.unwrapped
-    near = base.road.close_vehicles_to(base.vehicle, AGENT_RANGE, count=MAX_AGENTS, see_behind=True, sort=True)
+    near = base.road.close_vehicles_to(
+        base.vehicle, AGENT_RANGE, count=MAX_AGENTS, see_behind=True, sort=True
+    )
     return [id(v) for v in near]
 
 
@@ -169,7 +189,9 @@ def map_polylines(env: gym.Env, points: int) -> tuple[np.ndarray, np.ndarray, np
         for cls, lateral in lines:
             world = np.array([lane.position(si, lateral) for si in s])
             local = to_ego(world, np.asarray(ego.position), float(ego.heading))
-            keep = (local[:, 0] > -MAP_BEHIND - 1) & (local[:, 0] < MAP_AHEAD + 1) & (np.abs(local[:, 1]) < 30)
+            keep = (
+                (local[:, 0] > -MAP_BEHIND - 1) & (local[:, 0] < MAP_AHEAD + 1) & (np.abs(local[:, 1]) < 30)
+            )
             if keep.sum() < 2:
                 continue
             local = local[keep]
@@ -214,3 +236,45 @@ def agent_arrays(
                 out["agent_future"][i, k] = to_ego(snap[vid].position, origin, heading) - pos
                 out["agent_future_valid"][i, k] = True
     return out
+
+
+def expert_future(env: gym.Env, horizon: int, dt: float) -> tuple[list[dict[int, Snapshot]], bool]:
+    """The IDM + MOBIL expert's future from the *current* state: a copy of the road is stepped
+    `horizon` x `dt` seconds exactly as highway-env's own `_simulate` steps it, with the ego
+    driven by IDM + MOBIL (whatever it is following in the real episode). Returns one snapshot
+    per waypoint of every vehicle, keyed by the id of the *real* vehicle, and whether the copied
+    ego crashed. This is the oracle planner and the DAgger labeller.
+
+    Only the road is copied: `copy.deepcopy(env.unwrapped)` fails, the viewer holds a pygame
+    Clock. Copying also copies the road's random generator, so the real episode is not disturbed."""
+    import copy
+
+    base = env.unwrapped
+    road = copy.deepcopy(base.road)
+    real_ids = {id(c): id(v) for c, v in zip(road.vehicles, base.road.vehicles, strict=True)}
+    ego = road.vehicles[base.road.vehicles.index(base.vehicle)]
+    if getattr(ego, "plan", None) is not None:
+        # A closed-loop ego drives by its own IDM + MOBIL in the copy; its MOBIL decisions kept
+        # running while it followed the plan, so the lane-change intent is current.
+        ego.plan = None
+    sim_dt = 1.0 / SIM_FREQUENCY
+    futures = []
+    for _ in range(horizon):
+        for _ in range(round(dt / sim_dt)):
+            road.act()
+            road.step(sim_dt)
+        futures.append({real_ids[id(v)]: snapshot(v) for v in road.vehicles if id(v) in real_ids})
+    return futures, bool(ego.crashed)
+
+
+def expert_plan(env: gym.Env, horizon: int, dt: float) -> tuple[np.ndarray, list[dict[int, Snapshot]], bool]:
+    """`expert_future` as the model's output: (horizon, 2) ego-frame waypoints (x forward, y
+    left, metres), plus the futures and the crash flag."""
+    ego = env.unwrapped.vehicle
+    futures, crashed = expert_future(env, horizon, dt)
+    world = np.stack([f[id(ego)].position for f in futures])
+    return (
+        to_ego(world, np.asarray(ego.position, np.float64), float(ego.heading)).astype(np.float32),
+        futures,
+        crashed,
+    )

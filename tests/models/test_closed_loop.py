@@ -90,9 +90,13 @@ def test_closed_loop_smoke_with_the_tiny_model(tiny_model_dir, tiny_checkpoint, 
     assert [row["threshold"] for row in report["threshold_study"]] == [0.0, 1.0]
     assert report["threshold_study"][0]["fallback_rate"] == 0.0
     assert set(report["targets"]) >= {
-        "switch_collisions_not_above_expert",
-        "vadv2_driving_score_at_least_1.14x_deterministic",
+        "oracle_no_collision_no_offroad_progress_ge_97pct",
+        "vadv2_driving_score_ge_1.14x_deterministic",
+        "switch_collisions_le_2pct_at_fallback_le_10pct",
     }
+    # merge-v0 has no step cap of its own: --duration must still end every episode.
+    assert all(e["duration_s"] <= 4.0 + 1e-6 for e in report["episodes"])
+    assert pols["oracle"]["collision_rate"] == 0.0 and pols["oracle"]["offroad_rate"] == 0.0
     assert out.with_suffix(".md").read_text().startswith("| policy |")
     assert out.with_suffix(".png").stat().st_size > 1000
     from PIL import Image
@@ -120,3 +124,50 @@ def test_bad_arguments_fail_with_one_line(tiny_model_dir, capsys):
     assert "cannot read manifest" in capsys.readouterr().err
     assert evaluate(["closed-loop", "--url", "http://127.0.0.1:9", "--episodes", "1"]) == 2
     assert "http://127.0.0.1:9" in capsys.readouterr().err
+
+
+def test_oracle_plan_is_what_the_expert_then_drives():
+    import vadv2.models.data.highway as hw
+
+    config = VADv2Config()
+    env = hw.make_env("highway-3lane", config, 20.0)
+    env.reset(seed=7)
+    ego = hw.install_expert(env, np.random.default_rng(7), cls=cl._loop_ego_class())
+    for _ in range(4):
+        env.unwrapped.enable_auto_render = False
+        env.step(None)
+    pose = (ego.position.copy(), float(ego.heading))
+    plan, futures, crashed = hw.expert_plan(env, config.num_waypoints, config.dt)
+    driven = []
+    for _ in range(config.num_waypoints):
+        env.unwrapped.enable_auto_render = False
+        env.step(None)
+        driven.append(ego.position.copy())
+    assert not crashed and plan.shape == (6, 2) and plan.dtype == np.float32
+    np.testing.assert_allclose(plan, to_ego(np.stack(driven), *pose), atol=1e-3)
+    # Every other vehicle's future is the one the real road then shows, keyed by the real vehicle.
+    real = {id(v): v for v in env.unwrapped.road.vehicles}
+    for vid, snap in futures[-1].items():
+        np.testing.assert_allclose(snap.position, real[vid].position, atol=1e-3)
+    env.close()
+
+
+def test_oracle_recovers_from_an_offset_start():
+    """From 1.5 m off the lane centre, the oracle's plan heads back to it."""
+    env, ego = _ego_on_empty_road(25.0)
+    import vadv2.models.data.highway as hw
+
+    ego.position[1] += 1.5  # world +y is the driver's right: the car sits right of its lane centre
+    plan, _, _ = hw.expert_plan(env, 6, 0.5)
+    assert plan[-1, 1] == pytest.approx(1.5, abs=0.3)  # back to the centre: 1.5 m to the left
+    env.close()
+
+
+def test_infraction_score_counts_collisions_and_offroad_excursions():
+    e = {"crashed": True, "offroad_events": 2}
+    assert cl.infraction_score(e) == pytest.approx(cl.COLLISION_PENALTY * cl.OFFROAD_PENALTY**2)
+    assert cl.infraction_score({"crashed": False, "offroad_events": 0}) == 1.0
+    lo, hi = cl.wilson(0, 50)
+    assert lo == 0.0 and 0.05 < hi < 0.09  # 0 of 50 still leaves up to ~7 % plausible
+    lo, hi = cl.wilson(15, 50)
+    assert lo < 0.3 < hi

@@ -35,11 +35,14 @@ def test_resume_continues_from_last_epoch(tiny_data, tiny_run, tmp_path):
         "16",
         "--val-samples",
         "16",
+        "--train-vocab-subset",
+        "24",
     ]
     assert train([*args, "--epochs", "1"]) == 0
     assert train([*args, "--epochs", "2", "--resume"]) == 0
-    history = load_checkpoint(tmp_path / "last.pt")[1]["history"]
-    assert [h["epoch"] for h in history] == [0, 1]
+    model, provenance = load_checkpoint(tmp_path / "last.pt")
+    assert [h["epoch"] for h in provenance["history"]] == [0, 1]
+    assert model.config.train_vocab_subset == 24  # the flag reaches the config the loss uses
 
 
 def test_torchrun_ddp_two_processes(tiny_data, tmp_path):
