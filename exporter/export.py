@@ -218,7 +218,7 @@ def export(
 
 
 def _summary(provenance: dict) -> dict:
-    keep = ("code_version", "data", "data_manifest_sha256", "seed", "world_size")
+    keep = ("code_version", "data", "data_manifest_sha256", "seed", "world_size", "calibration")
     out = {k: provenance[k] for k in keep if k in provenance}
     if "metrics" in provenance:
         out["metrics"] = provenance["metrics"]

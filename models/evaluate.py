@@ -64,6 +64,97 @@ def predict(model: VADv2, split: DemoSplit, batch_size: int = 64, top_k: int = 5
     }
 
 
+@torch.no_grad()
+def all_logits(model: VADv2, split: DemoSplit, batch_size: int = 64) -> torch.Tensor:
+    """(S, N) logits over the whole vocabulary for every sample of a split."""
+    config = model.config
+    spec = FeatureSpec.from_config(config)
+    out = []
+    for start in range(0, len(split), batch_size):
+        index = np.arange(start, min(start + batch_size, len(split)))
+        a = split.arrays
+        f = spec.build_batch(
+            split.images(index, config.image_history), a["navi"][index], a["ego_state"][index]
+        )
+        out.append(model(*(torch.from_numpy(f[k]) for k in ("images", "navi", "ego_state")))[0].logits)
+    return torch.cat(out)
+
+
+def calibrate(args) -> int:
+    """Fit the temperature on val, report top-1 ECE on test before and after, write the calibrated
+    checkpoint (temperature folded in) and a reliability diagram."""
+    from .calibration import fit_temperature, fold_temperature, nll
+    from .checkpoint import save_checkpoint
+
+    try:
+        model, provenance = load_checkpoint(args.checkpoint)
+        val, test = load_split(args.data, "val"), load_split(args.data, "test")
+    except (CheckpointError, FileNotFoundError, ValueError) as exc:
+        print(f"vadv2-eval: error: {exc}", file=sys.stderr)  # noqa: T201
+        return 2
+    if model.config.planner != "probabilistic":
+        msg = "only the probabilistic planner has a distribution to calibrate"
+        print(f"vadv2-eval: error: {msg}", file=sys.stderr)  # noqa: T201
+        return 2
+    vocab = model.vocabulary.numpy()
+    val_logits = all_logits(model, val)
+    val_target = torch.from_numpy(best_match(val.arrays["trajectory"], vocab))
+    temperature = fit_temperature(val_logits, val_target)
+    test_logits = all_logits(model, test)
+    correct = test_logits.argmax(-1).numpy() == best_match(test.arrays["trajectory"], vocab)
+    before = calibration(test_logits.softmax(-1).max(-1).values.numpy(), correct)
+    after = calibration((test_logits / temperature).softmax(-1).max(-1).values.numpy(), correct)
+    report = {
+        "temperature": temperature,
+        "fitted_on": f"{args.data} val ({len(val)} samples), NLL of the best-matching entry",
+        "val_nll": {
+            "before": nll(val_logits, val_target, 1.0),
+            "after": nll(val_logits, val_target, temperature),
+        },
+        "test_samples": len(test),
+        "test_top1_ece": {"before": before["ece"], "after": after["ece"]},
+        "test_top1_accuracy": float(correct.mean()),
+        "reliability": {"before": before["bins"], "after": after["bins"]},
+    }
+    fold_temperature(model, temperature)
+    save_checkpoint(
+        args.out,
+        model,
+        {
+            **provenance,
+            "calibration": {k: report[k] for k in ("temperature", "fitted_on", "val_nll", "test_top1_ece")},
+        },
+    )
+    report_path = Path(args.report)
+    report_path.parent.mkdir(parents=True, exist_ok=True)
+    report_path.write_text(json.dumps(report, indent=2) + "\n")
+    if args.picture:
+        reliability_diagram(Path(args.picture), before, after, temperature)
+    log.info("temperature %.3f: test top-1 ECE %.3f -> %.3f; wrote %s and %s", temperature, before["ece"], after["ece"],
+             args.out, report_path)  # fmt: skip
+    return 0
+
+
+def reliability_diagram(path: Path, before: dict, after: dict, temperature: float) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(4.6, 4.2), dpi=110)
+    ax.plot([0, 1], [0, 1], ":", color="gray", label="perfect calibration")
+    for name, cal, style in (("before", before, "o--"), (f"after (T = {temperature:.2f})", after, "s-")):
+        conf = [b["confidence"] for b in cal["bins"]]
+        acc = [b["accuracy"] for b in cal["bins"]]
+        ax.plot(conf, acc, style, label=f"{name}: ECE {cal['ece']:.3f}")
+    ax.set(xlabel="top-1 probability", ylabel="top-1 accuracy (best-matching entry)", xlim=(0, 1), ylim=(0, 1),
+           title="VADv2 top-1 reliability, test split")  # fmt: skip
+    ax.legend(fontsize=8, loc="upper left")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
 def evaluate(model: VADv2, split: DemoSplit) -> tuple[dict, dict[str, np.ndarray]]:
     config: VADv2Config = model.config
     pred = predict(model, split)
@@ -186,6 +277,20 @@ def main(argv: list[str] | None = None) -> int:
     ol.add_argument("--max-samples", type=int, default=0, help="evaluate only the first N samples (0: all)")
     ol.add_argument("--out", default="report.json", help="JSON report path")
     ol.add_argument("--picture", help="PNG of one scene with the top-K trajectories coloured by probability")
+    cal = sub.add_parser(
+        "calibrate", help="fit the planning distribution's temperature on val; ECE on test before and after"
+    )
+    cal.add_argument("checkpoint", help="the VADv2 checkpoint (.pt)")
+    cal.add_argument(
+        "--data", default="data/demos", help="vadv2-data folder with val and test splits (default data/demos)"
+    )
+    cal.add_argument(
+        "--out", required=True, help="calibrated checkpoint to write (the temperature folded in)"
+    )
+    cal.add_argument(
+        "--report", default="runs/calibration.json", help="JSON report (default runs/calibration.json)"
+    )
+    cal.add_argument("--picture", help="reliability diagram PNG, before and after")
     from .data.highway import SCENES
 
     cl = sub.add_parser(
@@ -228,6 +333,8 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     if args.command == "closed-loop":
         return closed_loop.run(args)
+    if args.command == "calibrate":
+        return calibrate(args)
     torch.set_num_threads(max(torch.get_num_threads(), 1))
     return open_loop(args)
 

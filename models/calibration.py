@@ -1,0 +1,39 @@
+"""Temperature scaling of the planning distribution (Guo et al., 2017), fitted on validation.
+
+The top-1 probability is the confidence that switches between the learned and the rule-based
+planner, so it must mean what it says. One scalar T divides every logit (the ranking is
+unchanged); it is chosen by the negative log-likelihood of the best-matching vocabulary entry on
+the validation split, which is the event the distribution loss trains p(a) to predict, and folded
+into the score head's last layer so the checkpoint, its export and the service all carry it with
+no extra operation.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from .model import VADv2
+
+
+def nll(logits: torch.Tensor, target: torch.Tensor, temperature: float) -> float:
+    """Mean -log p(target) of softmax(logits / T). logits (S, N), target (S,)."""
+    scaled = logits / temperature
+    return float((torch.logsumexp(scaled, -1) - scaled.gather(1, target[:, None]).squeeze(1)).mean())
+
+
+def fit_temperature(logits: torch.Tensor, target: torch.Tensor) -> float:
+    """The T in [0.05, 20] minimising validation NLL: a log-spaced grid, then a finer one around
+    its best point (NLL is smooth and unimodal in log T, so this needs no optimiser)."""
+    grid = np.logspace(np.log10(0.05), np.log10(20.0), 61)
+    best = min(grid, key=lambda t: nll(logits, target, t))
+    fine = best * np.logspace(-0.05, 0.05, 41)
+    return float(min(fine, key=lambda t: nll(logits, target, t)))
+
+
+def fold_temperature(model: VADv2, temperature: float) -> None:
+    """logits / T, folded into the last Linear of the score MLP (its output is the logit)."""
+    last = model.planner.score[-1]
+    with torch.no_grad():
+        last.weight /= temperature
+        last.bias /= temperature
