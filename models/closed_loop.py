@@ -737,7 +737,6 @@ def run(args) -> int:
         ]
         report["recommended_threshold"] = recommend_threshold(report["threshold_study"])
     report["targets"] = targets(report["policies"])
-    report["episodes"] = results
     if args.gif:
         recorder: list = []
         scene, seed = seeds[args.gif_episode]
@@ -746,10 +745,17 @@ def run(args) -> int:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(report, indent=1) + "\n")
+    # Per-episode records are large: beside the summary, for analysis, not for the model folder.
+    out.with_suffix(".episodes.json").write_text(json.dumps(results) + "\n")
     out.with_suffix(".md").write_text(markdown(report))
     plot(out.with_suffix(".png"), report)
     print(markdown(report))
-    log.info("wrote %s (+ .md, .png) in %.0f s; targets %s", out, time.time() - start, report["targets"])
+    log.info(
+        "wrote %s (+ .episodes.json, .md, .png) in %.0f s; targets %s",
+        out,
+        time.time() - start,
+        report["targets"],
+    )
     return 0
 
 

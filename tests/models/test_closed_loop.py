@@ -82,7 +82,8 @@ def test_closed_loop_smoke_with_the_tiny_model(tiny_model_dir, tiny_checkpoint, 
     # No top-1 probability reaches 1, so switching hands every step to the rule-based planner:
     # it must then drive exactly like the expert on the same seeds.
     assert pols["vadv2-switch"]["fallback_rate"] == 1.0
-    by = {(e["policy"], e["threshold"], e["seed"]): e for e in report["episodes"]}
+    episodes = json.loads(out.with_suffix(".episodes.json").read_text())
+    by = {(e["policy"], e["threshold"], e["seed"]): e for e in episodes}
     for seed in (cl.SEED_BASE["test"], cl.SEED_BASE["test"] + 1):
         assert by[("vadv2-switch", 1.0, seed)]["progress_m"] == by[("expert", 1.0, seed)]["progress_m"]
         assert by[("vadv2", 1.0, seed)]["planning_steps"] > 0
@@ -95,7 +96,7 @@ def test_closed_loop_smoke_with_the_tiny_model(tiny_model_dir, tiny_checkpoint, 
         "switch_collisions_le_2pct_at_fallback_le_10pct",
     }
     # merge-v0 has no step cap of its own: --duration must still end every episode.
-    assert all(e["duration_s"] <= 4.0 + 1e-6 for e in report["episodes"])
+    assert all(e["duration_s"] <= 4.0 + 1e-6 for e in episodes)
     assert pols["oracle"]["collision_rate"] == 0.0 and pols["oracle"]["offroad_rate"] == 0.0
     assert out.with_suffix(".md").read_text().startswith("| policy |")
     assert out.with_suffix(".png").stat().st_size > 1000
@@ -110,8 +111,8 @@ def test_closed_loop_through_the_real_service(live_server, tmp_path):
     rc = evaluate(["closed-loop", "--url", live_server.url, "--policies", "vadv2-filter", "--episodes", "1",
                    "--duration", "3", "--workers", "1", "--out", str(out)])  # fmt: skip
     assert rc == 0
-    report = json.loads(out.read_text())
-    episode = next(e for e in report["episodes"] if e["policy"] == "vadv2-filter")
+    episodes = json.loads(out.with_suffix(".episodes.json").read_text())
+    episode = next(e for e in episodes if e["policy"] == "vadv2-filter")
     assert episode["planning_steps"] == len(episode["latency_ms"]) > 0
 
 
