@@ -275,7 +275,7 @@ def main(argv: list[str] | None = None) -> int:
         "--split", default="test", choices=["train", "val", "test"], help="split to evaluate (default test)"
     )
     ol.add_argument("--max-samples", type=int, default=0, help="evaluate only the first N samples (0: all)")
-    ol.add_argument("--out", default="report.json", help="JSON report path")
+    ol.add_argument("--out", default="runs/report.json", help="JSON report path (default runs/report.json)")
     ol.add_argument("--picture", help="PNG of one scene with the top-K trajectories coloured by probability")
     cal = sub.add_parser(
         "calibrate", help="fit the planning distribution's temperature on val; ECE on test before and after"
@@ -324,7 +324,9 @@ def main(argv: list[str] | None = None) -> int:
     cl.add_argument("--workers", type=int, default=2, help="episode processes (default 2)")
     cl.add_argument("--threads", type=int, default=1, help="inference threads per process (default 1)")
     cl.add_argument(
-        "--out", default="closed-loop.json", help="results JSON; .md and .png are written beside it"
+        "--out",
+        default="runs/closed-loop.json",
+        help="results JSON; .md and .png are written beside it (default runs/closed-loop.json)",
     )
     cl.add_argument("--gif", help="also write an animated GIF of one episode with the top-K drawn")
     cl.add_argument("--gif-policy", default="vadv2-switch", choices=POLICIES, help="policy shown in the GIF")
