@@ -121,7 +121,8 @@ class Instrument:
         if route is not None:
             return route.path
         if self.plain_paths is None:
-            self.plain_paths = {r.path for r in scope["app"].routes if "{" not in r.path}
+            paths = (getattr(r, "path", None) for r in scope["app"].routes)  # included routers have none
+            self.plain_paths = {p for p in paths if p and "{" not in p}
         return scope["path"] if scope["path"] in self.plain_paths else "unmatched"
 
     async def __call__(self, scope, receive, send):

@@ -1,0 +1,310 @@
+"""Hostile input and hostile clients against a real vadv2-serve process (issue 13): every bad body
+answers 4xx in the envelope naming the field, the limits hold while reading, the event loop keeps
+answering while large bodies decode, departed clients are not errors, SIGTERM exits 0."""
+
+import json
+import os
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import threading
+import time
+import zlib
+
+import httpx
+import numpy as np
+import pytest
+
+from tests.conftest import LiveServer
+
+V2 = "/v2/models/vadv2/infer"
+
+
+@pytest.fixture(scope="module")
+def server(tiny_model_dir):
+    srv = LiveServer(tiny_model_dir, header_timeout_s=1, body_timeout_s=3, max_batch_size=1)
+    yield srv
+    srv.stop()
+
+
+@pytest.fixture(scope="module")
+def info(server):
+    return httpx.get(server.url + "/model").json()
+
+
+def rss_mb(pid: int) -> float:
+    with open(f"/proc/{pid}/status") as f:
+        return next(int(line.split()[1]) for line in f if line.startswith("VmRSS")) / 1024
+
+
+def safetensors_body(header: dict, data: bytes = b"") -> bytes:
+    head = json.dumps(header).encode()
+    return struct.pack("<Q", len(head)) + head + data
+
+
+def png_header_only(width: int, height: int) -> bytes:
+    """A PNG that claims width x height pixels: 40-odd bytes, no image data needed to open it."""
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0)
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", ihdr)
+        + chunk(b"IDAT", zlib.compress(b"\0" * 16))
+        + chunk(b"IEND", b"")
+    )
+
+
+def scene(info, **override):
+    d = info["scene_groups"][0]["d_model"]
+    groups = {g["name"]: {"tokens": [[0.1] * d] * g["default_size"]} for g in info["scene_groups"]}
+    return {"scene": {**groups, **override}, "navi": 0, "ego_state": [20, 0, 0, 0, 0]}
+
+
+def v2_body(info, **override):
+    d = info["scene_groups"][0]["d_model"]
+    inputs = {}
+    for g in info["scene_groups"]:
+        n = g["default_size"]
+        inputs[f"{g['name']}_tokens"] = {"shape": [1, n, d], "datatype": "FP32", "data": [0.1] * (n * d)}
+        inputs[f"{g['name']}_mask"] = {"shape": [1, n], "datatype": "BOOL", "data": [True] * n}
+    inputs["navi"] = {"shape": [1, 6], "datatype": "FP32", "data": [1, 0, 0, 0, 0, 0]}
+    inputs["ego_state"] = {"shape": [1, 5], "datatype": "FP32", "data": [20, 0, 0, 0, 0]}
+    inputs.update(override)
+    return {"inputs": [{"name": k, **v} for k, v in inputs.items()]}
+
+
+JSON = {"content-type": "application/json"}
+ST = {"content-type": "application/x-safetensors"}
+DEEP = b"[" * 10_000 + b"]" * 10_000
+
+
+def catalogue(info):
+    """(class, path, body bytes, headers, field the error must name or None)."""
+    d = info["scene_groups"][0]["d_model"]
+    frames = info["image_shape"][0]
+    b64 = __import__("base64").b64encode
+    st_ok = {"navi": {"dtype": "F32", "shape": [6], "data_offsets": [0, 24]}}
+    return [
+        # 1. unbounded parsing
+        ("deep json", "/plan", DEEP, JSON, None),
+        ("deep json", V2, DEEP, JSON, None),
+        ("deep safetensors header", "/plan", struct.pack("<Q", len(DEEP)) + DEEP, ST, "body"),
+        ("deep field", "/plan", json.dumps(scene(info)).replace('"navi": 0', '"navi": ' + "[" * 5000 + "]" * 5000).encode(), JSON, None),
+        # 2. shape arithmetic
+        ("shape overflow b64", "/plan", json.dumps(scene(info, map={"tokens": {"b64": "", "shape": [4294967296, 4294967296], "dtype": "float32"}})).encode(), JSON, "scene.map.tokens"),
+        ("shape overflow safetensors", "/plan", safetensors_body({"map_tokens": {"dtype": "F32", "shape": [2**62, 4, 256], "data_offsets": [0, 0]}}), ST, "body"),
+        ("shape overflow v2", V2, json.dumps(v2_body(info, navi={"shape": [2**62, 4, 256], "datatype": "FP32", "data": []})).encode(), JSON, "navi"),
+        # 3. unexpected types
+        ("dtype list", "/plan", json.dumps(scene(info, map={"tokens": {"b64": "", "shape": [0], "dtype": ["float32"]}})).encode(), JSON, "scene.map.tokens"),
+        ("dtype dict", "/plan", json.dumps(scene(info, map={"tokens": {"b64": "", "shape": [0], "dtype": {}}})).encode(), JSON, "scene.map.tokens"),
+        ("400-digit integer", "/plan", json.dumps(scene(info, map={"tokens": [[10**400] * d]})).encode(), JSON, "scene.map.tokens"),
+        ("uint8 300", "/plan", json.dumps({"images": np.full(info["image_shape"], 300).tolist(), "navi": 0, "ego_state": [1, 0, 0, 0, 0]}).encode(), JSON, "images"),
+        ("uint8 -1", "/plan", json.dumps({"images": np.full(info["image_shape"], -1).tolist(), "navi": 0, "ego_state": [1, 0, 0, 0, 0]}).encode(), JSON, "images"),
+        ("v2 float binary_data_size", V2, json.dumps(v2_body(info, navi={"shape": [1, 6], "datatype": "FP32", "parameters": {"binary_data_size": 24.0}})).encode(), JSON, "navi"),
+        ("v2 navi shape []", V2, json.dumps(v2_body(info, navi={"shape": [], "datatype": "FP32", "data": [1]})).encode(), JSON, "navi"),
+        ("v2 batch 0", V2, json.dumps(v2_body(info, navi={"shape": [0, 6], "datatype": "FP32", "data": []})).encode(), JSON, "navi"),
+        ("v2 header length not a number", V2, json.dumps(v2_body(info)).encode(), {**JSON, "Inference-Header-Content-Length": "abc"}, "Inference-Header-Content-Length"),
+        ("v2 header length too long", V2, json.dumps(v2_body(info)).encode(), {**JSON, "Inference-Header-Content-Length": "99999999"}, "Inference-Header-Content-Length"),
+        # 4. decompression bomb
+        ("png bomb", "/plan", json.dumps({"images": [b64(png_header_only(20000, 20000)).decode()] * frames, "navi": 0, "ego_state": [1, 0, 0, 0, 0]}).encode(), JSON, "images[0]"),
+        # 5. empty groups
+        ("empty group json", "/plan", json.dumps(scene(info, map={"tokens": []})).encode(), JSON, "scene.map.tokens"),
+        ("empty group b64", "/plan", json.dumps(scene(info, map={"tokens": {"b64": "", "shape": [0, d], "dtype": "float32"}})).encode(), JSON, "scene.map.tokens"),
+        ("empty group v2", V2, json.dumps(v2_body(info, map_tokens={"shape": [1, 0, d], "datatype": "FP32", "data": []}, map_mask={"shape": [1, 0], "datatype": "BOOL", "data": []})).encode(), JSON, "map"),
+        # 9. envelope for the router's own errors
+        ("unknown path", "/nope", b"{}", JSON, None),
+        # 13. safetensors refuses what JSON refuses
+        ("safetensors unknown tensor", "/plan", safetensors_body({**st_ok, "bogus": {"dtype": "F32", "shape": [1], "data_offsets": [24, 28]}}, b"\0" * 28), ST, "bogus"),
+        ("safetensors overlapping offsets", "/plan", safetensors_body({**st_ok, "ego_state": {"dtype": "F32", "shape": [5], "data_offsets": [0, 20]}}, b"\0" * 24), ST, "body"),
+    ]  # fmt: skip
+
+
+def test_bad_input_catalogue_answers_4xx_in_the_envelope(server, info):
+    pid = server.proc.pid
+    before = rss_mb(pid)
+    failures = []
+    for name, path, body, headers, field in catalogue(info):
+        r = httpx.post(server.url + path, content=body, headers=headers, timeout=30)
+        err = (
+            r.json().get("error")
+            if r.headers.get("content-type", "").startswith("application/json")
+            else None
+        )
+        ok = (
+            400 <= r.status_code < 500
+            and err is not None
+            and set(err) == {"code", "type", "message", "field", "request_id"}
+        )
+        if not ok or (field is not None and field not in (err["field"] or "")):
+            failures.append((name, path, r.status_code, r.text[:300]))
+    assert not failures, failures
+    r = httpx.get(server.url + "/plan", timeout=5)  # 405, enveloped, with Allow
+    assert (
+        r.status_code == 405
+        and r.json()["error"]["type"] == "method_not_allowed"
+        and "POST" in r.headers["allow"]
+    )
+    assert httpx.get(server.url + "/readyz").status_code == 200
+    assert httpx.post(server.url + "/plan", json=scene(info), timeout=30).status_code == 200
+    assert rss_mb(pid) - before < 100
+    metrics = httpx.get(server.url + "/metrics").text
+    assert 'status_class="5xx"' not in metrics
+    assert 'route="/openapi.json"' in metrics or httpx.get(server.url + "/openapi.json").status_code == 200
+
+
+def test_openapi_and_docs_have_their_own_metric_label(server):
+    httpx.get(server.url + "/openapi.json")
+    httpx.get(server.url + "/docs")
+    metrics = httpx.get(server.url + "/metrics").text
+    assert 'route="/openapi.json"' in metrics and 'route="/docs"' in metrics
+
+
+def test_chunked_upload_over_the_limit_is_refused_while_reading(server):
+    """400 MB sent chunked (no Content-Length): 413 after the limit, RSS grows by far less."""
+    pid = server.proc.pid
+    before = rss_mb(pid)
+    peak = before
+    chunk = b"x" * (1 << 20)
+    sock = socket.create_connection(("127.0.0.1", server.port))
+    sock.sendall(
+        b"POST /plan HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nTransfer-Encoding: chunked\r\n\r\n"
+    )
+    sent = 0
+    try:
+        while sent < 400 << 20:
+            sock.sendall(b"%x\r\n" % len(chunk) + chunk + b"\r\n")
+            sent += len(chunk)
+            if sent % (32 << 20) == 0:
+                peak = max(peak, rss_mb(pid))
+    except (BrokenPipeError, ConnectionResetError):
+        pass  # the server answered and closed: what we want
+    sock.settimeout(5)
+    try:
+        answer = sock.recv(4096)
+    except (ConnectionResetError, TimeoutError):
+        answer = b""
+    sock.close()
+    peak = max(peak, rss_mb(pid))
+    assert sent < 400 << 20 or answer.startswith(b"HTTP/1.1 413"), answer[:200]
+    if answer:
+        assert answer.startswith(b"HTTP/1.1 413"), answer[:200]
+    assert peak - before < 50, (before, peak)
+    assert httpx.get(server.url + "/readyz").status_code == 200
+
+
+def test_health_answers_while_large_bodies_decode(server, info):
+    """Four ~15 MB JSON bodies decoding at once: /healthz keeps answering within 100 ms (the
+    issue's bound; before, one such body stalled it for 1.2 s)."""
+    d = info["scene_groups"][0]["d_model"]
+    rows = (15 << 20) // (d * 8)
+    big = json.dumps(
+        scene(info, map={"tokens": np.full((rows, d), 0.1234).tolist()})
+    ).encode()  # 422: M > 1024
+    latencies, done = [], threading.Event()
+
+    def post_big():
+        httpx.post(server.url + "/plan", content=big, headers=JSON, timeout=120)
+
+    threads = [threading.Thread(target=post_big) for _ in range(4)]
+    with httpx.Client(base_url=server.url, timeout=10) as client:
+        client.get("/healthz")
+        for t in threads:
+            t.start()
+        watcher = threading.Thread(target=lambda: ([t.join() for t in threads], done.set()))
+        watcher.start()
+        while not done.is_set():
+            start = time.perf_counter()
+            assert client.get("/healthz").status_code == 200
+            latencies.append(time.perf_counter() - start)
+            time.sleep(0.01)
+    assert len(latencies) >= 10
+    assert max(latencies) < 0.1, sorted(latencies)[-5:]
+
+
+def test_client_disconnects_are_counted_apart_and_not_logged_as_errors(tiny_model_dir):
+    srv = LiveServer(tiny_model_dir, max_batch_size=1)
+    try:
+        info = httpx.get(srv.url + "/model").json()
+        body = json.dumps(scene(info)).encode()
+        for _ in range(3):  # mid-body: half the announced body, then gone
+            s = socket.create_connection(("127.0.0.1", srv.port))
+            s.sendall(
+                b"POST /plan HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: %d\r\n\r\n"
+                % len(body)
+            )
+            s.sendall(body[: len(body) // 2])
+            time.sleep(0.2)
+            s.close()
+        time.sleep(0.5)
+        metrics = httpx.get(srv.url + "/metrics").text
+        assert 'vadv2_client_disconnects_total{route="/plan"} 3.0' in metrics
+        assert 'status_class="5xx"' not in metrics
+        assert httpx.post(srv.url + "/plan", content=body, headers=JSON).status_code == 200
+    finally:
+        log = srv.stop()
+    assert "Traceback" not in log and '"level": "error"' not in log
+    assert log.count('"msg": "client disconnected"') == 3
+
+
+def test_slow_clients_are_cut_off_and_others_still_served(server, info):
+    """200 connections sending their headers a byte at a time are closed after header_timeout_s
+    (1 s here); a normal request succeeds meanwhile."""
+    socks = []
+    for _ in range(200):
+        s = socket.create_connection(("127.0.0.1", server.port))
+        s.sendall(b"POST /plan HTTP/1.1\r\nHo")
+        socks.append(s)
+    assert httpx.post(server.url + "/plan", json=scene(info), timeout=30).status_code == 200
+    time.sleep(2.5)
+    closed = 0
+    for s in socks:
+        s.settimeout(2)
+        try:
+            closed += s.recv(1) == b""
+        except ConnectionResetError:
+            closed += 1  # closed by the server with a reset: as good
+        except TimeoutError:
+            pass
+        s.close()
+    assert closed == 200
+
+
+def test_sigterm_exits_0_after_draining(tiny_model_dir):
+    srv = LiveServer(tiny_model_dir)
+    srv.proc.send_signal(signal.SIGTERM)
+    srv.proc.communicate(timeout=60)
+    assert srv.proc.returncode == 0
+
+
+@pytest.mark.parametrize("damage", ["no_scene_groups", "pickled_vocabulary", "corrupt_graph"])
+def test_bad_model_directory_is_one_line_and_exit_2(tiny_model_dir, tmp_path, damage):
+    import shutil
+
+    from vadv2.service.engine import sha256_file
+
+    model = tmp_path / "model"
+    shutil.copytree(tiny_model_dir, model)
+    manifest = json.loads((model / "manifest.json").read_text())
+    if damage == "no_scene_groups":
+        del manifest["scene_groups"]
+    elif damage == "pickled_vocabulary":
+        np.save(model / "vocabulary.npy", np.array([{"a": 1}], dtype=object), allow_pickle=True)
+        manifest["files"]["vocabulary"]["sha256"] = sha256_file(model / "vocabulary.npy")
+    else:
+        path = model / manifest["files"]["planner"]["path"]
+        path.write_bytes(b"not an onnx graph")
+        manifest["files"]["planner"]["sha256"] = sha256_file(path)
+        for key in list(manifest["files"]):
+            if key.startswith("planner") and key != "planner":
+                del manifest["files"][key]
+    (model / "manifest.json").write_text(json.dumps(manifest))
+    out = subprocess.run([sys.executable, "-m", "vadv2.service.cli", "--model-dir", str(model)],
+                         capture_output=True, text=True, timeout=120, env={**os.environ})  # fmt: skip
+    assert out.returncode == 2
+    lines = (out.stdout + out.stderr).strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in lines[0] and str(model) in lines[0], lines
