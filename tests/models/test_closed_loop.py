@@ -172,3 +172,28 @@ def test_infraction_score_counts_collisions_and_offroad_excursions():
     assert lo == 0.0 and 0.05 < hi < 0.09  # 0 of 50 still leaves up to ~7 % plausible
     lo, hi = cl.wilson(15, 50)
     assert lo < 0.3 < hi
+
+
+@pytest.mark.parametrize("workers", ["1", "2"])
+def test_sigterm_stops_a_closed_loop_run(tiny_model_dir, tmp_path, workers):
+    """SDL swallows SIGTERM in a process that renders, and a pool would drain its whole queue:
+    the run must stop promptly either way, with the signal's status."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "vadv2.models.evaluate", "closed-loop", "--model-dir", str(tiny_model_dir),
+         "--policies", "vadv2", "--episodes", "40", "--duration", "20", "--workers", workers,
+         "--out", str(tmp_path / "cl.json")],
+        stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    for line in proc.stderr:  # wait until episodes are running
+        if "[1/" in line:
+            break
+    proc.send_signal(signal.SIGTERM)
+    start = time.monotonic()
+    assert proc.wait(timeout=60) == 128 + signal.SIGTERM
+    assert time.monotonic() - start < 30  # one episode at most, never the 80 queued
+    assert not (tmp_path / "cl.json").exists()
