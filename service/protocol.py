@@ -26,7 +26,8 @@ MAX_COORD_M = 1000.0  # candidate trajectory coordinates
 # large for a float is refused as "not a valid number" instead of overflowing later.
 Number = Annotated[float, Strict()]
 Flag = Annotated[bool, Strict()]
-Pixel = Annotated[int, Strict(), Field(ge=0, le=255)]
+# Integers are lax: JSON Schema counts 47.0 as an integer, so the server must too (47.5 is refused).
+Pixel = Annotated[int, Field(ge=0, le=255)]
 
 
 class Request(BaseModel):
@@ -37,7 +38,7 @@ class B64Tensor(Request):
     """A tensor as base64 of its little-endian bytes, row-major."""
 
     b64: str = Field(description="base64 of len = prod(shape) * itemsize bytes")
-    shape: list[Annotated[int, Strict(), Field(ge=0)]] = Field(max_length=8)
+    shape: list[Annotated[int, Field(ge=0)]] = Field(max_length=8)
     dtype: Literal["float32", "float64", "float16", "int64", "int32", "uint8", "bool"]
 
 
@@ -77,7 +78,7 @@ class SceneGroupInput(Request):
 
 
 class PlanInputs(PlanOptions):
-    navi: str | Annotated[int, Strict()] | list[Number] = Field(
+    navi: str | int | list[Number] = Field(
         description="navigation command: class name, class index, or one-hot vector"
     )
     ego_state: dict[str, Number] | list[Number] = Field(
@@ -129,7 +130,7 @@ class PlanRequest(PlanOptions):
     __metadata__, each value a JSON text or a plain string; navi and ego_state may come as tensors
     instead), and of in-process callers that hand `decode` their arrays."""
 
-    navi: str | Annotated[int, Strict()] | list[Number] | None = None
+    navi: str | int | list[Number] | None = None
     ego_state: dict[str, Number] | list[Number] | None = None
     rule_filter: bool = False
 
