@@ -2,7 +2,7 @@
 
 Demonstrations only hold states on the expert's own path, so a planner that drifts slightly
 off-centre or off-heading has never seen the way back. Here a driver other than the expert moves
-the car through the closed loop (`closed_loop.run_episode`):
+the car through the closed loop (`closed_loop.episode.run_episode`):
 
     vadv2   the current learned planner's top-1 (DAgger: its own mistakes are what it must learn)
     dart    the oracle with perturbations (DART: cheaper, no model in the loop)
@@ -17,11 +17,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .closed_loop import LoopSettings, run_episode
+from .closed_loop.episode import LoopSettings, run_episode
 from .config import VADv2Config
 from .data.generate import SAMPLE_KEYS
-
-RECOVERY_DRIVERS = ("vadv2", "dart")
 
 
 def collect_episode(

@@ -1,5 +1,5 @@
 """`vadv2-eval open-loop`: the paper's open-loop metrics on the test seeds (`vadv2-eval
-closed-loop`, driving with the planner in the loop, lives in closed_loop.py).
+closed-loop`, driving with the planner in the loop, lives in the closed_loop package).
 
     vadv2-eval open-loop runs/vadv2/best.pt --baseline runs/det/best.pt --out report.json
 
@@ -20,9 +20,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from . import closed_loop
 from .checkpoint import CheckpointError, load_checkpoint
-from .closed_loop import POLICIES, SEED_BASE
+from .closed_loop import cli as closed_loop
+from .closed_loop.episode import POLICIES, SEED_BASE
 from .config import VADv2Config
 from .data.dataset import DemoSplit, load_split
 from .features import FeatureSpec
@@ -294,7 +294,7 @@ def main(argv: list[str] | None = None) -> int:
     from .data.highway import SCENES
 
     cl = sub.add_parser(
-        "closed-loop", help="drive highway-env with the planner in the loop (see models/closed_loop.py)"
+        "closed-loop", help="drive highway-env with the planner in the loop (see models/closed_loop/)"
     )
     src = cl.add_mutually_exclusive_group()
     src.add_argument("--url", help="a running vadv2-serve, called through the SDK")

@@ -114,7 +114,7 @@ def _shard_job(path: str, jobs: list[tuple[str, int]], config_dict: dict, durati
         if driver == "expert":
             ep = run_episode(scene, seed, config, duration)
         else:
-            from ..closed_loop import LoopSettings
+            from ..closed_loop.episode import LoopSettings
             from ..dagger import collect_episode
 
             ep = collect_episode(driver, scene, seed, LoopSettings(duration, {}, f"dir:{planner_dir}", None, 1), config)

@@ -3,7 +3,8 @@ import json
 import numpy as np
 import pytest
 
-from vadv2.models import closed_loop as cl
+from vadv2.models.closed_loop import control, scoring
+from vadv2.models.closed_loop.episode import POLICIES, SEED_BASE
 from vadv2.models.config import VADv2Config
 from vadv2.models.data.highway import to_ego
 from vadv2.models.evaluate import main as evaluate
@@ -14,7 +15,7 @@ def _ego_on_empty_road(speed: float):
 
     env = hw.make_env("highway-fast-v0", VADv2Config(), 20.0, {"lanes_count": 3, "vehicles_count": 0})
     env.reset(seed=0)
-    ego = hw.install_expert(env, np.random.default_rng(0), cls=cl._loop_ego_class())
+    ego = hw.install_expert(env, np.random.default_rng(0), cls=control.loop_ego_class())
     ego.speed = speed
     ego.scoring = True
     return env, ego
@@ -23,11 +24,11 @@ def _ego_on_empty_road(speed: float):
 def test_plan_to_world_inverts_the_ego_frame():
     traj = np.array([[10.0, 1.0], [20.0, 3.0]], np.float32)  # forward and to the left
     pos, heading = np.array([100.0, 8.0]), 0.3
-    plan = cl.plan_to_world(traj, pos, heading, 0.5)
+    plan = control.plan_to_world(traj, pos, heading, 0.5)
     assert plan[:, 0].tolist() == [0.0, 0.5, 1.0]
     np.testing.assert_allclose(to_ego(plan[1:, 1:], pos, heading), traj, atol=1e-5)
     # Left in the ego frame is -y in highway-env's world frame when heading along +x.
-    assert cl.plan_to_world(traj, pos, 0.0, 0.5)[1, 2] < pos[1]
+    assert control.plan_to_world(traj, pos, 0.0, 0.5)[1, 2] < pos[1]
 
 
 def test_controller_tracks_a_replanned_lane_change_and_the_plan_speed():
@@ -42,7 +43,9 @@ def test_controller_tracks_a_replanned_lane_change_and_the_plan_speed():
     for _ in range(24):  # 12 s, replanned every 0.5 s from the current pose, as the loop does
         xs = ego.position[0] + 20.0 * 0.5 * np.arange(1, 7)  # the plan asks for 20 m/s
         world = np.stack([xs, lane_change(xs)], -1)
-        ego.follow(cl.plan_to_world(to_ego(world, ego.position, ego.heading), ego.position, ego.heading, 0.5))
+        ego.follow(
+            control.plan_to_world(to_ego(world, ego.position, ego.heading), ego.position, ego.heading, 0.5)
+        )
         env.unwrapped.enable_auto_render = False
         env.step(None)
         errors.append(ego.position[1] - lane_change(ego.position[0]))
@@ -55,7 +58,7 @@ def test_controller_tracks_a_replanned_lane_change_and_the_plan_speed():
 
 def test_handing_back_to_the_rule_based_planner_keeps_the_current_lane():
     env, ego = _ego_on_empty_road(25.0)
-    ego.follow(cl.plan_to_world(np.array([[12.0 * k, 1.0 * k] for k in range(1, 7)], np.float32),
+    ego.follow(control.plan_to_world(np.array([[12.0 * k, 1.0 * k] for k in range(1, 7)], np.float32),
                                 ego.position, ego.heading, 0.5))  # fmt: skip
     for _ in range(8):
         env.unwrapped.enable_auto_render = False
@@ -77,14 +80,14 @@ def test_closed_loop_smoke_with_the_tiny_model(tiny_model_dir, tiny_checkpoint, 
     assert rc == 0
     report = json.loads(out.read_text())
     pols = report["policies"]
-    assert list(pols) == list(cl.POLICIES)
+    assert list(pols) == list(POLICIES)
     assert pols["expert"]["route_completion"] == 1.0 and pols["expert"]["fallback_rate"] == 0.0
     # No top-1 probability reaches 1, so switching hands every step to the rule-based planner:
     # it must then drive exactly like the expert on the same seeds.
     assert pols["vadv2-switch"]["fallback_rate"] == 1.0
     episodes = json.loads(out.with_suffix(".episodes.json").read_text())
     by = {(e["policy"], e["threshold"], e["seed"]): e for e in episodes}
-    for seed in (cl.SEED_BASE["test"], cl.SEED_BASE["test"] + 1):
+    for seed in (SEED_BASE["test"], SEED_BASE["test"] + 1):
         assert by[("vadv2-switch", 1.0, seed)]["progress_m"] == by[("expert", 1.0, seed)]["progress_m"]
         assert by[("vadv2", 1.0, seed)]["planning_steps"] > 0
     assert pols["vadv2"]["fallback_rate"] == 0.0 and pols["vadv2"]["latency_ms_p50"] > 0
@@ -133,7 +136,7 @@ def test_oracle_plan_is_what_the_expert_then_drives():
     config = VADv2Config()
     env = hw.make_env("highway-3lane", config, 20.0)
     env.reset(seed=7)
-    ego = hw.install_expert(env, np.random.default_rng(7), cls=cl._loop_ego_class())
+    ego = hw.install_expert(env, np.random.default_rng(7), cls=control.loop_ego_class())
     for _ in range(4):
         env.unwrapped.enable_auto_render = False
         env.step(None)
@@ -166,11 +169,13 @@ def test_oracle_recovers_from_an_offset_start():
 
 def test_infraction_score_counts_collisions_and_offroad_excursions():
     e = {"crashed": True, "offroad_events": 2}
-    assert cl.infraction_score(e) == pytest.approx(cl.COLLISION_PENALTY * cl.OFFROAD_PENALTY**2)
-    assert cl.infraction_score({"crashed": False, "offroad_events": 0}) == 1.0
-    lo, hi = cl.wilson(0, 50)
+    assert scoring.infraction_score(e) == pytest.approx(
+        scoring.COLLISION_PENALTY * scoring.OFFROAD_PENALTY**2
+    )
+    assert scoring.infraction_score({"crashed": False, "offroad_events": 0}) == 1.0
+    lo, hi = scoring.wilson(0, 50)
     assert lo == 0.0 and 0.05 < hi < 0.09  # 0 of 50 still leaves up to ~7 % plausible
-    lo, hi = cl.wilson(15, 50)
+    lo, hi = scoring.wilson(15, 50)
     assert lo < 0.3 < hi
 
 

@@ -1,0 +1,158 @@
+"""`vadv2-eval closed-loop`: run the policies on the same seeds, score them, write the report."""
+
+from __future__ import annotations
+
+import json
+import logging
+import multiprocessing
+import signal
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
+from pathlib import Path
+
+from ..config import VADv2Config
+from .episode import POLICIES, SEED_BASE, LoopSettings, episode_job, run_episode
+from .report import GIF_VIEW, markdown, plot, write_gif
+from .scoring import recommend_threshold, summarize, targets
+
+log = logging.getLogger("vadv2.eval")
+
+
+def _exit_on_sigterm(signum, frame):
+    raise SystemExit(128 + signum)
+
+
+def run(args) -> int:
+    signal.signal(signal.SIGTERM, _exit_on_sigterm)
+    policies = args.policies.split(",")
+    unknown = [p for p in policies if p not in POLICIES]
+    if unknown:
+        print(f"vadv2-eval: error: unknown policies {unknown}; choose from {list(POLICIES)}", file=sys.stderr)
+        return 2
+    try:
+        env_config = json.loads(args.env_config) if args.env_config else {}
+        if not isinstance(env_config, dict):
+            raise ValueError("must be a JSON object")
+    except ValueError as exc:
+        print(f"vadv2-eval: error: --env-config: {exc}", file=sys.stderr)
+        return 2
+    thresholds = [float(t) for t in args.thresholds.split(",")] if args.thresholds else []
+    if args.url:
+        planner = f"url:{args.url}"
+    else:
+        from vadv2.service.settings import default_model_dir
+
+        planner = f"dir:{args.model_dir or default_model_dir()}"
+    if not 0 <= args.gif_episode < args.episodes:
+        print(f"vadv2-eval: error: --gif-episode must be below --episodes ({args.episodes})", file=sys.stderr)
+        return 2
+    try:
+        config = _model_config(args)
+    except (ValueError, OSError) as exc:  # a bad model directory, or no server at --url
+        print(f"vadv2-eval: error: {exc}", file=sys.stderr)
+        return 2
+    threshold = args.threshold
+    if threshold is None:
+        from vadv2.service.settings import Settings
+
+        threshold = Settings.model_fields["confidence_threshold"].default
+    settings = LoopSettings(args.duration, env_config, planner, args.baseline, args.threads)
+    base = SEED_BASE[args.split] if args.seed is None else args.seed
+    scenes = args.env.split(",")
+    seeds = [(scenes[i % len(scenes)], base + i) for i in range(args.episodes)]
+    named = list(dict.fromkeys(["expert", *policies]))  # the expert is every route's reference
+    runs = [(p, threshold) for p in named]
+    runs += [("vadv2-switch", t) for t in thresholds if t != threshold or "vadv2-switch" not in policies]
+    jobs = [(p, t, scene, seed, settings, config.to_dict()) for p, t in runs for scene, seed in seeds]
+    log.info("%d episodes (%d seeds x %d runs) on %d workers", len(jobs), len(seeds), len(runs), args.workers)
+    start = time.time()
+    results = []
+    try:
+        if args.workers <= 1:
+            for i, job in enumerate(jobs, 1):
+                results.append(episode_job(job))
+                _progress(i, len(jobs), results[-1], start)
+        else:
+            pool = ProcessPoolExecutor(args.workers)
+            try:
+                for i, res in enumerate(pool.map(episode_job, jobs), 1):
+                    results.append(res)
+                    _progress(i, len(jobs), res, start)
+            except BaseException:
+                # SIGTERM or Ctrl-C: queued episodes are dropped and running ones stopped now,
+                # not after the whole queue drained.
+                pool.shutdown(wait=False, cancel_futures=True)
+                for child in multiprocessing.active_children():
+                    child.terminate()
+                raise
+            pool.shutdown()
+    except (ValueError, OSError) as exc:
+        print(f"vadv2-eval: error: {exc}", file=sys.stderr)
+        return 2
+    reference = {(e["scene"], e["seed"]): e["progress_m"] for e in results if e["policy"] == "expert"}
+    by_run: dict[tuple[str, float], list[dict]] = {}
+    for e in results:
+        by_run.setdefault((e["policy"], e["threshold"]), []).append(e)
+    report = {
+        "split": args.split, "seed_base": base, "episodes_per_policy": args.episodes, "scenes": scenes,
+        "env_config": env_config, "duration_s": args.duration, "planner": planner, "baseline": args.baseline,
+        "threshold": threshold, "wall_s": round(time.time() - start, 1),
+        "policies": {p: summarize(by_run[(p, threshold)], reference) for p in named},
+    }  # fmt: skip
+    if thresholds:
+        study = sorted(set(thresholds) | ({threshold} if "vadv2-switch" in policies else set()))
+        report["threshold_study"] = [
+            {"threshold": t, **summarize(by_run[("vadv2-switch", t)], reference)} for t in study
+        ]
+        report["recommended_threshold"] = recommend_threshold(report["threshold_study"])
+    report["targets"] = targets(report["policies"])
+    if args.gif:
+        recorder: list = []
+        scene, seed = seeds[args.gif_episode]
+        run_episode(args.gif_policy, threshold, scene, seed, settings_for_gif(settings), config, recorder)
+        write_gif(Path(args.gif), recorder, f"{args.gif_policy} {scene} seed {seed}")
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(report, indent=1) + "\n")
+    # Per-episode records are large: beside the summary, for analysis, not for the model folder.
+    out.with_suffix(".episodes.json").write_text(json.dumps(results) + "\n")
+    out.with_suffix(".md").write_text(markdown(report))
+    plot(out.with_suffix(".png"), report)
+    print(markdown(report))
+    log.info(
+        "wrote %s (+ .episodes.json, .md, .png) in %.0f s; targets %s",
+        out,
+        time.time() - start,
+        report["targets"],
+    )
+    return 0
+
+
+def settings_for_gif(settings: LoopSettings) -> LoopSettings:
+    return replace(settings, env_config={**settings.env_config, **GIF_VIEW})
+
+
+def _model_config(args) -> VADv2Config:
+    """The sensor layout the planner expects, from the model it will call."""
+    if args.url:
+        from vadv2_client import PlannerClient
+
+        try:
+            with PlannerClient(args.url) as client:
+                return VADv2Config.from_dict(client.model_info()["config"])
+        except Exception as exc:  # the network boundary: refused, timed out, not a vadv2-serve
+            raise ValueError(f"{args.url}: {exc}") from None
+    from vadv2.service.engine import load_manifest
+    from vadv2.service.settings import default_model_dir
+
+    return VADv2Config.from_dict(
+        load_manifest(Path(args.model_dir or default_model_dir())).manifest["config"]
+    )
+
+
+def _progress(i: int, n: int, e: dict, start: float) -> None:
+    log.info("[%d/%d] %s t=%.2f %s seed %d: %s, %.0f m, fallback %d/%d (%.0f s)", i, n, e["policy"], e["threshold"],
+             e["scene"], e["seed"], "CRASH" if e["crashed"] else "ok", e["progress_m"], e["fallback_steps"],
+             e["planning_steps"], time.time() - start)  # fmt: skip

@@ -1,0 +1,170 @@
+"""One closed-loop episode: the sensor every 0.5 s, the policy's plan, the ego following it."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..config import VADv2Config
+from .control import Perturber, loop_ego_class, plan_to_world
+from .planners import CheckpointPlanner, ModelDirPlanner, Proposal, ServicePlanner
+from .report import snapshot_frame
+
+POLICIES = ("expert", "oracle", "deterministic", "vadv2", "vadv2-switch", "vadv2-filter")
+# vadv2-data uses train 0+, val 1,000,000+, test 2,000,000+: closed loop gets ranges of its own.
+SEED_BASE = {"val": 3_000_000, "test": 4_000_000}
+
+
+@dataclass
+class Episode:
+    policy: str
+    threshold: float
+    scene: str
+    seed: int
+    crashed: bool
+    crash_time_s: float | None
+    crash_partner_xy: list[float] | None  # where the vehicle we hit was, ego frame (x forward, y left), m
+    offroad_s: float
+    offroad_events: int  # separate excursions off the road
+    progress_m: float
+    duration_s: float
+    planning_steps: int
+    fallback_steps: int
+    mean_abs_jerk: float  # m/s^3
+    mean_abs_lat_accel: float  # m/s^2
+    p95_abs_lat_accel: float
+    latency_ms: list[float]
+
+
+def comfort(trace: list[tuple[float, float, float]]) -> tuple[float, float, float]:
+    """(mean |jerk|, mean and 95th percentile |lateral acceleration|) from the per-step trace.
+    highway-env's kinematic model lets IDM's lane-keeping snap the heading within one step (tens
+    of m/s^2 for 0.1 s), so a percentile says more than the maximum."""
+    if len(trace) < 4:
+        return 0.0, 0.0, 0.0
+    t, v, h = (np.array(c) for c in zip(*trace, strict=True))
+    dt = np.diff(t)
+    accel = np.diff(v) / dt
+    jerk = np.diff(accel) / dt[1:]
+    lat = v[1:] * np.diff(h) / dt
+    return float(np.abs(jerk).mean()), float(np.abs(lat).mean()), float(np.percentile(np.abs(lat), 95))
+
+
+@dataclass
+class LoopSettings:
+    duration: float
+    env_config: dict
+    planner: str  # "url:<URL>" or "dir:<model dir>"
+    baseline: str | None
+    threads: int
+
+
+_PLANNERS: dict[str, object] = {}
+
+
+def get_planner(policy: str, settings: LoopSettings):
+    """Planners are created once per process and reused across episodes."""
+    key = "baseline" if policy == "deterministic" else "vadv2"
+    if key not in _PLANNERS:
+        if key == "baseline":
+            if not settings.baseline:
+                raise ValueError("the deterministic policy needs --baseline CHECKPOINT")
+            _PLANNERS[key] = CheckpointPlanner(Path(settings.baseline), settings.threads)
+        elif settings.planner.startswith("url:"):
+            _PLANNERS[key] = ServicePlanner(settings.planner[4:])
+        else:
+            _PLANNERS[key] = ModelDirPlanner(Path(settings.planner[4:]), settings.threads)
+    return _PLANNERS[key]
+
+
+def run_episode(
+    policy: str, threshold: float, scene: str, seed: int, settings: LoopSettings, config: VADv2Config,
+    recorder: list | None = None, labeller=None,
+) -> Episode:  # fmt: skip
+    """One episode. With `recorder`, each planning step's rendered frame and proposals are appended.
+    With `labeller`, it is called at every planning step before the car moves, as
+    labeller(env, frames, oracle) with the frames so far and the oracle's `expert_plan` from the
+    current state (the DAgger collector records visited states this way)."""
+    from ..data import highway as hw
+
+    env = hw.make_env(
+        scene, config, settings.duration, settings.env_config, "rgb_array" if recorder is not None else None
+    )
+    rng = np.random.default_rng(seed)
+    env.reset(seed=seed)
+    ego = hw.install_expert(env, rng, cls=loop_ego_class())
+    base = env.unwrapped
+    base.observation_type.observe()  # re-render with the new ego as observer, as vadv2-data does
+    planner = None if policy in ("expert", "oracle", "dart") else get_planner(policy, settings)
+    perturb = Perturber(np.random.default_rng([seed, 1])) if policy == "dart" else None
+    frames, latency = [], []
+    steps = fallbacks = 0
+    done = False
+    while not done:
+        base.enable_auto_render = False
+        frames.append(hw.frames_to_sensor(base.observation_type.obs)[-1].copy())
+        proposal = None
+        ego.scoring = len(frames) >= config.image_history
+        if ego.scoring and (labeller is not None or policy in ("oracle", "dart")):
+            start = time.perf_counter()
+            oracle = hw.expert_plan(env, config.num_waypoints, config.dt)
+            oracle_ms = (time.perf_counter() - start) * 1000.0
+            if labeller is not None:
+                labeller(env, frames, oracle)
+            if policy != "expert" and planner is None:
+                plan = oracle[0] if perturb is None else perturb(oracle[0])
+                proposal = Proposal(plan[None], np.ones(1, np.float32), 1.0, False, oracle_ms)
+        if planner is not None and ego.scoring:
+            proposal = planner.plan(
+                np.stack(frames[-config.image_history :]), hw.ego_state(ego), 0,  # 0: follow_lane
+                threshold if policy == "vadv2-switch" else 0.0, policy == "vadv2-filter",
+            )  # fmt: skip
+        if proposal is not None:
+            steps += 1
+            fallbacks += proposal.fallback
+            latency.append(proposal.latency_ms)
+            learned = not proposal.fallback
+            ego.follow(
+                plan_to_world(proposal.trajectories[0], ego.position, ego.heading, config.dt)
+                if learned
+                else None
+            )
+        if recorder is not None:
+            recorder.append(snapshot_frame(env, ego, proposal, config.dt))
+        _, _, terminated, truncated, _ = env.step(None)
+        # merge-v0 has no step cap and ignores `duration`: the loop enforces it for every env.
+        done = terminated or truncated or ego.crashed or ego.clock >= settings.duration - 1e-6
+    partner = _crash_partner(env, ego) if ego.crashed else None
+    env.close()
+    jerk, lat_mean, lat_p95 = comfort(ego.trace)
+    return Episode(
+        policy=policy, threshold=threshold, scene=scene, seed=seed, crashed=bool(ego.crashed),
+        crash_time_s=round(ego.clock, 2) if ego.crashed else None, crash_partner_xy=partner,
+        offroad_s=round(ego.offroad_s, 2), offroad_events=ego.offroad_events,
+        progress_m=round(ego.progress, 2), duration_s=round(ego.clock, 2), planning_steps=steps,
+        fallback_steps=int(fallbacks), mean_abs_jerk=jerk, mean_abs_lat_accel=lat_mean, p95_abs_lat_accel=lat_p95,
+        latency_ms=[round(x, 2) for x in latency],
+    )  # fmt: skip
+
+
+def _crash_partner(env, ego) -> list[float] | None:
+    """Ego-frame position of the nearest other crashed vehicle: in front means we ran into it
+    (speed control), beside means a lane change cut it off, behind means it ran into us."""
+    from ..data.highway import to_ego
+
+    others = [v for v in env.unwrapped.road.vehicles if v is not ego and v.crashed]
+    if not others:
+        return None
+    near = min(others, key=lambda v: float(np.hypot(*(v.position - ego.position))))
+    return [
+        round(float(c), 2)
+        for c in to_ego(np.asarray(near.position), np.asarray(ego.position), float(ego.heading))
+    ]
+
+
+def episode_job(args: tuple) -> dict:
+    policy, threshold, scene, seed, settings, config_dict = args
+    return asdict(run_episode(policy, threshold, scene, seed, settings, VADv2Config.from_dict(config_dict)))
