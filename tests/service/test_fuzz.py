@@ -59,6 +59,7 @@ def test_live_openapi(live_server):
     api = schemathesis.openapi.from_url(live_server.url + "/openapi.json")
     operations = [result.ok() for result in api.get_all_operations()]
     assert len(operations) >= 8
+    calls = []
 
     for operation in operations:
 
@@ -75,5 +76,7 @@ def test_live_openapi(live_server):
             if case.path == "/plan" and isinstance(case.body, dict):
                 consistent(case.body, info)
             case.call_and_validate(base_url=live_server.url, excluded_checks=checks_off)
+            calls.append(case.path)
 
         run()
+    print(f"schemathesis: {len(calls)} cases over {len(operations)} operations, all checks passed")
