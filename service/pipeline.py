@@ -264,8 +264,8 @@ def decode(
         raise InputError("ego_state", f"values beyond +-{MAX_INPUT_ABS:g}")
     t = info.vocabulary.shape[1]
     cand_value = arrays.get("candidates", getattr(req, "candidates", None))
-    if cand_value is None:
-        candidates = np.zeros((0, t, 2), np.float32)
+    if cand_value is None or (isinstance(cand_value, list) and not cand_value):
+        candidates = np.zeros((0, t, 2), np.float32)  # [] is no candidates, not a 1-d array
     else:
         candidates = parse_array("candidates", cand_value, "float32", 3)
         if candidates.shape[1:] != (t, 2) or len(candidates) > settings.max_candidates:
