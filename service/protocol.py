@@ -352,9 +352,10 @@ def served_schema(components: dict, *, groups: list[tuple[str, int]], d_model: i
     scene = components["ScenePlanRequest"]["properties"]
     scene["scene"] = {"anyOf": [{"type": "object", "properties": {g: {"$ref": "#/components/schemas/SceneGroupInput"}
                                                                    for g, _ in groups},
-                                 "required": [g for g, _ in groups], "additionalProperties": False}, {"type": "null"}],
+                                 "required": [g for g, _ in groups], "additionalProperties": False}],
                       "description": scene["scene"]["description"]}  # fmt: skip
-    scene["scene_tokens"] = {"anyOf": [_matrix((total, total), d_model, _number(MAX_INPUT_ABS)), b64, {"type": "null"}],
+    # No null for scene / scene_tokens: the oneOf below counts a present key as the form chosen.
+    scene["scene_tokens"] = {"anyOf": [_matrix((total, total), d_model, _number(MAX_INPUT_ABS)), b64],
                              "description": f"ungrouped ({total}, {d_model}) tokens in cascade order {dict(groups)}"}  # fmt: skip
     scene["scene_mask"] = {"anyOf": [{"type": "array", "items": flag, "minItems": total, "maxItems": total}, b64,
                                      {"type": "null"}], "description": scene["scene_mask"]["description"]}  # fmt: skip
