@@ -75,7 +75,8 @@ def test_live_openapi(live_server):
                 checks_off.append(positive_data_acceptance)
             if case.path == "/plan" and isinstance(case.body, dict):
                 consistent(case.body, info)
-            case.call_and_validate(base_url=live_server.url, excluded_checks=checks_off)
+            # A generous timeout: on 2 shared cores a legal request can queue behind training jobs.
+            case.call_and_validate(base_url=live_server.url, excluded_checks=checks_off, timeout=120)
             calls.append(case.path)
 
         run()

@@ -38,6 +38,7 @@ def test_two_replicas_serve_plans_and_share_the_load(tiny_model_dir, tmp_path, m
     import ray
     from ray import serve
     from vadv2_client import PlannerClient
+    from vadv2_client import ValidationError as PlanValidationError
     from vadv2_client.loadtest import main as loadtest
 
     port = free_port()
@@ -58,8 +59,12 @@ def test_two_replicas_serve_plans_and_share_the_load(tiny_model_dir, tmp_path, m
             plan = client.plan(scene, [20.0, 0, 0, 0, 0], top_k=3)
             assert plan.trajectories.shape == (3, info["num_waypoints"], 2)
             assert np.all(np.diff(plan.probabilities) <= 0)
-            with pytest.raises(Exception, match="ego_state"):
-                client.plan(scene, [20.0])  # validation errors come through Ray unchanged
+            with pytest.raises(PlanValidationError) as refused:
+                client.plan(scene, [20.0])
+            # Validation errors come through Ray unchanged: the status and the field in the envelope.
+            assert refused.value.status == 422 and refused.value.field.startswith("ego_state"), (
+                refused.value.field
+            )
         out = tmp_path / "load.json"
         assert loadtest(["--url", url, "--mode", "closed", "--concurrency", "4", "--duration", "6",
                          "--out", str(out)]) == 0  # fmt: skip
