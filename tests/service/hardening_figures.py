@@ -1,0 +1,88 @@
+"""Issue 13's figures against a real vadv2-serve on loopback (a measurement, not a test):
+
+    python -m tests.service.hardening_figures MODEL_DIR
+
+Prints the server's RSS growth while a 400 MB chunked upload is refused, /healthz latency while
+four ~15 MB JSON bodies decode, and the exit status after SIGTERM."""
+
+from __future__ import annotations
+
+import json
+import signal
+import socket
+import sys
+import threading
+import time
+
+import httpx
+import numpy as np
+
+from tests.conftest import LiveServer
+from tests.service.test_hardening import rss_mb, scene
+
+
+def chunked_upload(server: LiveServer, megabytes: int = 400) -> str:
+    """Streams a chunked body far over the limit; the server must refuse it while reading."""
+    pid = server.proc.pid
+    before = peak = rss_mb(pid)
+    sock = socket.create_connection(("127.0.0.1", server.port))
+    sock.sendall(
+        b"POST /plan HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nTransfer-Encoding: chunked\r\n\r\n"
+    )
+    chunk, sent = b"x" * (1 << 20), 0
+    try:
+        while sent < megabytes << 20:
+            sock.sendall(b"%x\r\n" % len(chunk) + chunk + b"\r\n")
+            sent += len(chunk)
+            if sent % (16 << 20) == 0:
+                peak = max(peak, rss_mb(pid))
+    except OSError:  # the server closed the connection after its 413
+        pass
+    sock.settimeout(5)
+    try:
+        answer = sock.recv(200)
+    except OSError:
+        answer = b""
+    peak = max(peak, rss_mb(pid))
+    return f"chunked {megabytes} MB: sent {sent >> 20} MB, answer {answer[:12]!r}, RSS {before:.0f} -> peak {peak:.0f} MB"
+
+
+def health_under_large_bodies(server: LiveServer, info: dict, bodies: int = 4) -> str:
+    d = info["scene_groups"][0]["d_model"]
+    big = json.dumps(
+        scene(info, map={"tokens": np.full(((15 << 20) // (d * 8), d), 0.1234).tolist()})
+    ).encode()
+
+    def post():
+        httpx.post(
+            server.url + "/plan", content=big, headers={"content-type": "application/json"}, timeout=120
+        )
+
+    senders = [threading.Thread(target=post) for _ in range(bodies)]
+    latency = []
+    with httpx.Client(base_url=server.url) as client:
+        client.get("/healthz")
+        for t in senders:
+            t.start()
+        while any(t.is_alive() for t in senders):
+            start = time.perf_counter()
+            client.get("/healthz")
+            latency.append(time.perf_counter() - start)
+            time.sleep(0.005)
+    ms = np.array(latency) * 1e3
+    return (f"/healthz during {bodies} x {len(big) / 1e6:.1f} MB bodies: n={len(ms)} p50={np.percentile(ms, 50):.1f} ms "
+            f"p99={np.percentile(ms, 99):.1f} ms max={ms.max():.1f} ms")  # fmt: skip
+
+
+def main(model_dir: str) -> None:
+    server = LiveServer(model_dir)
+    info = httpx.get(server.url + "/model").json()
+    print(chunked_upload(server))
+    print(health_under_large_bodies(server, info))
+    server.proc.send_signal(signal.SIGTERM)
+    server.proc.communicate(timeout=60)
+    print("SIGTERM exit status", server.proc.returncode)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1])
