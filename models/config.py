@@ -55,6 +55,9 @@ class VADv2Config:
     # L of Eq. 2. Because the exponent is 2*pi*j/L, only the first ~L/12 frequencies vary over
     # +-100 m; 64 keeps a fine ladder of wavelengths in that band.
     num_frequencies: int = 64
+    # Eq. 2's frequency ladder: "paper" (as printed) or "vad" (the official code's); see
+    # planning_token.sinusoidal_encoding. Measured on validation in issue 12's notes.
+    token_encoding: str = "paper"
     navi_classes: tuple[str, ...] = NAVI_CLASSES
     ego_state_fields: tuple[str, ...] = EGO_STATE_FIELDS
     # highway-env has no traffic lights or stop signs, so the traffic-element group is empty by
@@ -93,6 +96,8 @@ class VADv2Config:
             raise ValueError(f"d_model={self.d_model} must be divisible by num_heads={self.num_heads}")
         if self.planner not in ("probabilistic", "deterministic"):
             raise ValueError(f"planner must be 'probabilistic' or 'deterministic', got {self.planner!r}")
+        if self.token_encoding not in ("paper", "vad"):
+            raise ValueError(f"token_encoding must be 'paper' or 'vad', got {self.token_encoding!r}")
         names = [g.name for g in self.scene_groups]
         if len(set(names)) != len(names):
             raise ValueError(f"scene group names must be unique, got {names}")

@@ -65,6 +65,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         type=int,
         help="override the vocabulary entries scored per training batch (0: all)",
     )
+    p.add_argument(
+        "--token-encoding", choices=["paper", "vad"],
+        help="Eq. 2's frequency ladder: as printed in the paper, or as in the official VAD code (default: the config's)",
+    )  # fmt: skip
     p.add_argument("--epochs", type=int, default=8, help="passes over the training split (default 8)")
     p.add_argument(
         "--max-steps", type=int, default=0, help="stop after this many optimizer steps in all (0: no limit)"
@@ -213,7 +217,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
     config = tiny_config() if args.tiny else VADv2Config()
-    overrides = {"vocab_size": args.vocab_size, "train_vocab_subset": args.train_vocab_subset}
+    overrides = {
+        "vocab_size": args.vocab_size, "train_vocab_subset": args.train_vocab_subset, "token_encoding": args.token_encoding,
+    }  # fmt: skip
     config = config.replace(planner=args.planner, **{k: v for k, v in overrides.items() if v is not None})
     spec = FeatureSpec.from_config(config)
     if train.frames.shape[1:] != (config.image_height, config.image_width):

@@ -28,3 +28,23 @@ def test_encoding_first_frequency_is_plain_cos_sin():
 def test_planning_token_encoder_shape(tiny):
     tokens = PlanningTokenEncoder(tiny)(torch.zeros(10, tiny.num_waypoints, 2))
     assert tokens.shape == (10, tiny.d_model)
+
+
+def test_vad_encoding_matches_the_official_code_by_hand():
+    # VAD's pos2posemb: angle = pos * 2*pi / 10000^(2*floor(k/2)/F) with F = 2L channels.
+    traj = torch.tensor([[[1.5, -2.0]]], dtype=torch.float64)
+    enc = sinusoidal_encoding(traj, 4, "vad")
+    expected = []
+    for pos in (1.5, -2.0):
+        for j in range(4):
+            angle = pos * 2 * math.pi / 10000 ** (2 * j / 8)
+            expected += [math.cos(angle), math.sin(angle)]
+    torch.testing.assert_close(enc[0], torch.tensor(expected, dtype=torch.float64))
+
+
+def test_vad_encoding_varies_in_more_channels_over_a_vocabulary(tiny):
+    from tests.conftest import random_vocabulary
+
+    vocab = torch.from_numpy(random_vocabulary(tiny.replace(vocab_size=512)))
+    varying = {e: int((sinusoidal_encoding(vocab, 16, e).std(0) > 0.01).sum()) for e in ("paper", "vad")}
+    assert varying["vad"] > 2 * varying["paper"], varying
