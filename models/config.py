@@ -56,8 +56,11 @@ class VADv2Config:
     # +-100 m; 64 keeps a fine ladder of wavelengths in that band.
     num_frequencies: int = 64
     # Eq. 2's frequency ladder: "paper" (as printed) or "vad" (the official code's); see
-    # planning_token.sinusoidal_encoding. Measured on validation in issue 12's notes.
-    token_encoding: str = "paper"
+    # planning_token.sinusoidal_encoding. "vad" because it measured better on validation: same data,
+    # seed, vocabulary and schedule, after 730 steps, distribution NLL 2.33 vs 2.43 and top-1 L2 at
+    # 3 s 0.61 vs 0.65 m (the paper's ladder leaves 1,361 of 1,536 channels nearly constant over the
+    # vocabulary; VAD's, 220). The shipped default model was trained before that and says "paper".
+    token_encoding: str = "vad"
     navi_classes: tuple[str, ...] = NAVI_CLASSES
     ego_state_fields: tuple[str, ...] = EGO_STATE_FIELDS
     # highway-env has no traffic lights or stop signs, so the traffic-element group is empty by
@@ -138,6 +141,8 @@ class VADv2Config:
         if unknown:
             raise ValueError(f"unknown config fields {sorted(unknown)}")
         data = dict(data)
+        # Configs written before the option existed were all trained with Eq. 2 as printed.
+        data.setdefault("token_encoding", "paper")
         if "scene_groups" in data:
             data["scene_groups"] = tuple(
                 g if isinstance(g, SceneGroup) else SceneGroup(**g) for g in data["scene_groups"]

@@ -48,3 +48,10 @@ def test_vad_encoding_varies_in_more_channels_over_a_vocabulary(tiny):
     vocab = torch.from_numpy(random_vocabulary(tiny.replace(vocab_size=512)))
     varying = {e: int((sinusoidal_encoding(vocab, 16, e).std(0) > 0.01).sum()) for e in ("paper", "vad")}
     assert varying["vad"] > 2 * varying["paper"], varying
+
+
+def test_a_config_from_before_the_option_keeps_the_papers_ladder(tiny):
+    stored = tiny.to_dict()
+    del stored["token_encoding"]
+    assert type(tiny).from_dict(stored).token_encoding == "paper"
+    assert tiny.token_encoding == "vad"  # new models take the ladder that measured better
