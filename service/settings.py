@@ -46,9 +46,9 @@ class Settings(BaseSettings):
         2000.0, gt=0, le=600_000, description="default per-request deadline (504 when exceeded)"
     )
     # From the closed-loop threshold study of the default model on validation seeds
-    # (models/default/closed-loop-val.md): 0.15 had the fewest collisions among thresholds handing at
-    # most 20 % of planning steps to the rule-based planner (2 of 30 episodes, 17 % fallback; 0.13:
-    # 5 of 30; 0.20: none, at 27 % fallback).
+    # (models/default/closed-loop-val.md, 21 episodes per threshold, after calibration): 0.1, 0.15
+    # and 0.2 never collided, at 15 %, 18 % and 23 % fallback; 0.15 had the higher driving score of
+    # the two within a 20 % fallback budget. 0.05 hands over only 8 % but collides in 2 of 21.
     confidence_threshold: float = Field(
         0.15, ge=0, le=1, description="top-1 probability below which the decision is fallback"
     )

@@ -1,7 +1,7 @@
 """Ray Serve overhead: the same app served by vadv2-serve (one process) and by Ray Serve, loaded
 identically at low load (one request in flight), then N replicas at N in flight.
 
-    python clients/benchmarks/ray_overhead.py --model-dir service/model_repository/vadv2/1 --out ray.json
+    python clients/benchmarks/ray_overhead.py --model-dir service/model_repository/vadv2/2 --out ray.json
 
 Each server gets the same CPU budget per replica (--threads onnxruntime threads). The overhead is
 Ray's p50 minus vadv2-serve's p50 at concurrency 1: the extra hop through Ray's proxy and router.

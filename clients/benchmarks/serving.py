@@ -1,6 +1,6 @@
 """Serving benchmark: the default model served three ways and loaded identically.
 
-    python clients/benchmarks/serving.py --model-dir service/model_repository/vadv2/1 \
+    python clients/benchmarks/serving.py --model-dir service/model_repository/vadv2/2 \
         --checkpoint models/default/vadv2.pt --out serving.json
 
 (1) vadv2-serve (binary encoded-scene body), (2) a plain FastAPI endpoint running the PyTorch

@@ -8,6 +8,7 @@ import numpy as np
 
 from .control import plan_to_world
 from .planners import Proposal
+from .scoring import MAX_FALLBACK
 
 GIF_VIEW = {"screen_width": 720, "screen_height": 160, "scaling": 4.5, "centering_position": [0.2, 0.5]}
 
@@ -87,7 +88,10 @@ def markdown(report: dict) -> str:
             lines.append(f"| {row['threshold']:.3f} | {row['collision_rate']:.1%} | {row['fallback_rate']:.1%} | "
                          f"{row['progress_m']:.0f} | {row['driving_score']:.3f} |")  # fmt: skip
         rec = report.get("recommended_threshold")
-        lines += ["", f"Fewest collisions at <= 10 % fallback: threshold {'none' if rec is None else rec}"]
+        lines += [
+            "",
+            f"Fewest collisions at <= {MAX_FALLBACK:.0%} fallback: threshold {'none' if rec is None else rec}",
+        ]
     return "\n".join(lines) + "\n"
 
 

@@ -60,7 +60,13 @@ def summarize(episodes: list[dict], reference: dict[tuple[str, int], float]) -> 
     }
 
 
-def recommend_threshold(study: list[dict], max_fallback: float = 0.10) -> float | None:
+# Safety first, within a budget: a threshold that lets the learned planner drive more often but
+# collide more is not a better operating point (the val study of the shipped model: 0.05 hands
+# over 8 % of steps and collides in 9.5 % of episodes, 0.1 hands over 15 % and never collides).
+MAX_FALLBACK = 0.20
+
+
+def recommend_threshold(study: list[dict], max_fallback: float = MAX_FALLBACK) -> float | None:
     """The threshold with the fewest collisions among those handing at most `max_fallback` of the
     steps to the rule-based planner (ties: the higher driving score). Run it on the val split:
     choosing on test seeds would tune on them."""
