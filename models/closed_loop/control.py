@@ -110,9 +110,9 @@ def loop_ego_class():
                     lane.local_coordinates(self.position)[0] - lane.local_coordinates(before)[0]
                 )
             else:
-                self.offroad_events += self.was_on_road
+                self.offroad_events += int(self.was_on_road)
                 self.offroad_s += dt
-            self.was_on_road = self.on_road
+            self.was_on_road = bool(self.on_road)  # numpy bools would reach the JSON report
             self.trace.append((self.clock, float(self.speed), float(self.heading)))
 
     return LoopEgo

@@ -167,6 +167,18 @@ def test_oracle_recovers_from_an_offset_start():
     env.close()
 
 
+def test_leaving_the_road_counts_one_excursion_as_a_plain_int():
+    env, ego = _ego_on_empty_road(25.0)
+    # A plan that swerves 15 m to the right (world +y) leaves the 3-lane road.
+    ego.follow(control.plan_to_world(np.array([[12.0 * k, -3.0 * k] for k in range(1, 7)], np.float32),
+                                     ego.position, ego.heading, 0.5))  # fmt: skip
+    for _ in range(8):
+        env.unwrapped.enable_auto_render = False
+        env.step(None)
+    assert ego.offroad_s > 0 and ego.offroad_events == 1 and type(ego.offroad_events) is int
+    env.close()
+
+
 def test_infraction_score_counts_collisions_and_offroad_excursions():
     e = {"crashed": True, "offroad_events": 2}
     assert scoring.infraction_score(e) == pytest.approx(
