@@ -65,10 +65,15 @@ def test_gradient_reaches_every_parameter(tiny):
         model = VADv2(config, torch.randn(config.vocab_size, config.num_waypoints, 2) * 10).train()
         batch = synthetic_batch(config, 4)
         _loss_for(model, config, batch)["total"].backward()
+        # Every loss on the logits goes through a softmax, which a common shift leaves unchanged: the
+        # score head's last bias has an exactly-zero gradient in exact arithmetic (only float noise
+        # ever made it look otherwise), so it is the one parameter not asked to learn.
+        shift_invariant = {"planner.score.2.bias"} if planner == "probabilistic" else set()
         missing = [
             n
             for n, p in model.named_parameters()
-            if p.grad is None or not torch.isfinite(p.grad).all() or p.grad.abs().sum() == 0
+            if n not in shift_invariant
+            and (p.grad is None or not torch.isfinite(p.grad).all() or p.grad.abs().sum() == 0)
         ]
         assert not missing, f"{planner}: no gradient for {missing}"
 
