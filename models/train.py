@@ -94,6 +94,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--threads", type=int, default=0, help="torch threads per process (0: cores / processes)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt and OUT/resume.pt")
+    p.add_argument(
+        "--init",
+        help="start from this checkpoint's config, vocabulary, weights and ego normalisation with a fresh optimizer "
+        "and schedule (a DAgger round fine-tunes the previous round's model on the aggregated data)",
+    )
     return p.parse_args(argv)
 
 
@@ -216,7 +221,22 @@ def main(argv: list[str] | None = None) -> int:
         print(f"vadv2-train: error: {exc}", file=sys.stderr)  # noqa: T201
         return 2
 
-    config = tiny_config() if args.tiny else VADv2Config()
+    init = load_checkpoint(args.init)[0] if args.init else None
+    if init is not None:
+        clashing = [
+            flag for flag in ("tiny", "vocab_size", "vocabulary", "token_encoding") if getattr(args, flag)
+        ]
+        if clashing or args.planner != init.config.planner:
+            print(f"vadv2-train: error: --init {args.init} fixes the config, vocabulary and planner "  # noqa: T201
+                  f"({init.config.planner}); drop {', '.join('--' + f.replace('_', '-') for f in clashing) or '--planner'}", file=sys.stderr)  # fmt: skip
+            return 2
+        save_vocabulary(
+            out / "vocabulary.npy",
+            init.vocabulary.numpy(),
+            init.config.dt,
+            {"method": "reused", "source": str(args.init)},
+        )
+    config = init.config if init is not None else tiny_config() if args.tiny else VADv2Config()
     overrides = {
         "vocab_size": args.vocab_size, "train_vocab_subset": args.train_vocab_subset, "token_encoding": args.token_encoding,
     }  # fmt: skip
@@ -240,7 +260,10 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.manual_seed(args.seed)
     model = VADv2(config, torch.from_numpy(vocab))
-    model.set_ego_normalization(torch.from_numpy(train.arrays["ego_state"]))
+    if init is not None:
+        model.load_state_dict(init.state_dict())
+    else:
+        model.set_ego_normalization(torch.from_numpy(train.arrays["ego_state"]))
     model = model.to(device).train()
     optimizer = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
     steps_per_epoch = len(train) // (args.batch_size * world)

@@ -45,6 +45,24 @@ def test_resume_continues_from_last_epoch(tiny_data, tiny_run, tmp_path):
     assert model.config.train_vocab_subset == 24  # the flag reaches the config the loss uses
 
 
+def test_init_fine_tunes_from_a_checkpoint(tiny_data, tiny_run, tmp_path):
+    from vadv2.models.train import main as train
+
+    start, _ = load_checkpoint(tiny_run / "last.pt")
+    args = ["--data", str(tiny_data), "--out", str(tmp_path), "--init", str(tiny_run / "last.pt"),
+            "--epochs", "1", "--max-steps", "2", "--batch-size", "16", "--val-samples", "16"]  # fmt: skip
+    assert train(args) == 0
+    tuned, provenance = load_checkpoint(tmp_path / "last.pt")
+    assert tuned.config == start.config and torch.equal(tuned.vocabulary, start.vocabulary)
+    # The ego normalisation comes from the checkpoint, not from the data; the weights moved from the start.
+    assert torch.equal(
+        tuned.state_dict()["planner.ego_state.mean"], start.state_dict()["planner.ego_state.mean"]
+    )
+    moved = [k for k, v in tuned.state_dict().items() if not torch.equal(v, start.state_dict()[k])]
+    assert moved and provenance["history"][0]["step"] == 2
+    assert train([*args, "--tiny"]) == 2  # --init fixes the config: a clashing flag is refused
+
+
 def test_torchrun_ddp_two_processes(tiny_data, tmp_path):
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29531", "-m", "vadv2.models.train",
