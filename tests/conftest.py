@@ -140,6 +140,7 @@ class LiveServer:
     def __init__(self, model_dir, **settings):
         import subprocess
         import sys
+        import tempfile
 
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
@@ -156,8 +157,16 @@ class LiveServer:
         ]
         for k, v in settings.items():
             args += [f"--{k.replace('_', '-')}", str(v)]
-        self.proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        # The log goes to a file, not a pipe: nobody reads a pipe until stop(), and once its 64 KiB
+        # buffer fills the server's next log write blocks its event loop (the full suite's traffic
+        # did exactly that and the shared server stopped answering).
+        self.log = tempfile.NamedTemporaryFile("w+", prefix="vadv2-serve-", suffix=".log")  # noqa: SIM115
+        self.proc = subprocess.Popen(args, stdout=self.log, stderr=subprocess.STDOUT, text=True)
         self.wait_ready()
+
+    def output(self) -> str:
+        with open(self.log.name) as f:
+            return f.read()
 
     def wait_ready(self, timeout: float = 60.0) -> None:
         import time
@@ -167,7 +176,7 @@ class LiveServer:
         end = time.monotonic() + timeout
         while time.monotonic() < end:
             if self.proc.poll() is not None:
-                raise RuntimeError(f"server exited: {self.proc.stdout.read()}")
+                raise RuntimeError(f"server exited: {self.output()}")
             try:
                 if httpx.get(self.url + "/readyz", timeout=1).status_code == 200:
                     return
@@ -180,7 +189,9 @@ class LiveServer:
         import signal
 
         self.proc.send_signal(signal.SIGTERM)
-        out, _ = self.proc.communicate(timeout=30)
+        self.proc.wait(timeout=30)
+        out = self.output()
+        self.log.close()
         return out
 
 

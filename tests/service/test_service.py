@@ -15,17 +15,6 @@ from tests.conftest import LiveServer
 
 
 @pytest.fixture(scope="module")
-def live_server(tiny_model_dir):
-    """This module's own server. Late in the full suite the shared session server stops answering
-    (GET /metrics and /openapi.json time out after the earlier modules' traffic; each module alone
-    passes): an open bug, written up in issue 13's note. A fresh server keeps these tests about
-    their own behaviour until it is found."""
-    server = LiveServer(tiny_model_dir, max_batch_size=8, max_queue_delay_ms=5)
-    yield server
-    server.stop()
-
-
-@pytest.fixture(scope="module")
 def info(live_server):
     return httpx.get(live_server.url + "/model").json()
 
