@@ -24,6 +24,7 @@ import torch
 from onnx import TensorProto, helper
 from torch.utils.flop_counter import FlopCounterMode
 
+from vadv2.contract.manifest import Manifest
 from vadv2.models.checkpoint import load_checkpoint
 from vadv2.models.scene_tokens import SceneTokens
 
@@ -100,17 +101,16 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     model_dir = Path(args.model_dir)
-    manifest = json.loads((model_dir / "manifest.json").read_text())
-    files = manifest["files"]
+    manifest = Manifest.load(model_dir)
     model, _ = load_checkpoint(args.checkpoint)
     planner = model.planner
     with torch.no_grad():
         vocab_tokens = planner.planning_token(planner.vocabulary)
     with tempfile.TemporaryDirectory() as tmp:
         peak = matmul_peak_gflops(args.threads, Path(tmp), args.runs)
-    engines = {"onnxruntime fp32": files.get("planner_optimized", files["planner"])["path"]}
-    if "planner_int8" in files:
-        engines["onnxruntime int8"] = files.get("planner_int8_optimized", files["planner_int8"])["path"]
+    engines = {"onnxruntime fp32": manifest.path_of("planner")}
+    if "planner_int8" in manifest.files:
+        engines["onnxruntime int8"] = manifest.path_of("planner_int8")
     rows = []
     for b in (1, 8):
         feeds, scene, navi, ego = planner_feeds(model, b)
@@ -133,18 +133,18 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"{r['engine']:<18} {r['batch']:>5} {r['median_ms']:>10.2f} {r['gflop']:>7.2f} {r['gflops']:>8.0f} {r['of_fp32_peak']:>8.1%}"
         )  # noqa: T201
-    parity = manifest.get("parity", {})
+    parity = manifest.parity
     for key in ("planner_fp32", "planner_int8"):
-        if key in parity:
-            q = parity[key]
-            print(f"{key}: top-1 agreement {q['top1_agreement']:.1%}, top-10 overlap {q['top10_overlap_mean']:.2f} (min {q['top10_overlap_min']}), "  # noqa: T201
-                  f"max |logit diff| {q['max_abs_logit_diff']:.2e} on {q['samples']} {parity.get('source', '')}")  # fmt: skip
+        q = getattr(parity, key)
+        if q is not None:
+            gate = "; ".join(q.gate_failures()) or "passes"
+            print(f"{key}: top-1 agreement {q.top1_agreement:.1%}, near-tie agreement {q.near_tie_agreement:.1%}, "  # noqa: T201
+                  f"|delta top-1 p| p99 {q.delta_top1_probability_p99:.3f}, decisions flipped {q.decision_flips:.1%} at {q.threshold}, "
+                  f"top-10 overlap {q.top10_overlap_mean:.2f} (min {q.top10_overlap_min}), max |logit diff| {q.max_abs_logit_diff:.2e} "
+                  f"on {q.samples} {parity.source}; gate: {gate}")  # fmt: skip
     if args.json:
-        Path(args.json).write_text(
-            json.dumps(
-                {"peak_gflops": peak, "threads": args.threads, "rows": rows, "parity": parity}, indent=2
-            )
-        )
+        figures = {"peak_gflops": peak, "threads": args.threads, "rows": rows, "parity": parity.model_dump()}
+        Path(args.json).write_text(json.dumps(figures, indent=2))
     return 0
 
 

@@ -5,15 +5,13 @@
     encoder.onnx        sensor images -> scene tokens + agent / map predictions
     vocabulary.npy      (N, T, 2) float32, ego frame, metres
     manifest.json       config, I/O specs, checksums, versions, parity
-    planner.int8.onnx   with --int8: dynamically quantised planner
+    planner.int8.onnx   the dynamically quantised planner, where it passes the parity gate
     *.opt.onnx          with --optimize: onnxruntime-optimised graphs, saved offline
 """
 
 from __future__ import annotations
 
 import argparse
-import hashlib
-import json
 import logging
 import sys
 import time
@@ -23,8 +21,18 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from vadv2.contract.manifest import (
+    DEFAULT_CONFIDENCE_THRESHOLD,
+    FileEntry,
+    GraphSpec,
+    Manifest,
+    Parity,
+    PlannerParity,
+    SourceCheckpoint,
+    sha256_file,
+)
 from vadv2.models.checkpoint import CheckpointError, load_checkpoint
-from vadv2.service.engine import sha256_file as sha256
+from vadv2.models.model import VADv2
 
 from .graphs import (
     EncoderGraph,
@@ -40,7 +48,6 @@ log = logging.getLogger("vadv2.export")
 
 OPSET = 17
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "models" / "default" / "vadv2.pt"
-MANIFEST_SCHEMA = 1
 
 
 def _dynamic_axes(specs: list[dict]) -> dict[str, dict[int, str]]:
@@ -115,10 +122,13 @@ def export(
     optimize: bool,
     data: Path | None,
     samples: int,
+    force: bool = False,
+    threshold: float = DEFAULT_CONFIDENCE_THRESHOLD,
 ) -> Path:
+    """Writes OUT/NAME/VERSION. With `int8`, the quantised planner is measured against PyTorch and
+    written only if it passes the parity gate (or with `force`); its figures are recorded either way."""
     model, provenance = load_checkpoint(checkpoint)
     model = model.float().eval()
-    config = model.config
     root = out / name
     version = version or next_version(root)
     target = root / version
@@ -126,95 +136,91 @@ def export(
         raise FileExistsError(f"{target} already exists and is not empty; pick another --version")
     target.mkdir(parents=True, exist_ok=True)
 
+    inputs = parity_inputs(model, data, samples)  # images, navi, ego, candidates
+    _write_graphs(model, target, inputs)
+    images = inputs[0]
+    measured = {
+        "source": "validation samples" if data else "seeded random scenes",
+        "encoder": encoder_parity(model, target / "encoder.onnx", images),
+        "planner_fp32": planner_parity(model, target / "planner.onnx", *inputs, True, threshold),
+    }
+    files = {"planner": "planner.onnx", "encoder": "encoder.onnx", "vocabulary": "vocabulary.npy"}
+    if int8:
+        measured["planner_int8"] = _gated_int8(model, target, inputs, threshold, force, files)
+    if optimize:
+        for key in [k for k in files if k != "vocabulary"]:
+            dst = files[key].replace(".onnx", ".opt.onnx")
+            optimize_offline(target / files[key], target / dst)
+            files[f"{key}_optimized"] = dst
+    _write_manifest(model, target, name, version, checkpoint, provenance, files, Parity(**measured))
+    return target
+
+
+def _write_graphs(model: VADv2, target: Path, inputs: tuple[np.ndarray, ...]) -> None:
+    """planner.onnx, encoder.onnx and vocabulary.npy, traced on two of the parity samples."""
+    images, navi, ego, candidates = inputs
     start = time.perf_counter()
-    images, navi, ego, candidates = parity_inputs(model, data, samples)
     with torch.no_grad():
         scene, _ = model.scene_encoder(torch.from_numpy(images[:2]))
     example_scene = []
-    for g in config.active_groups:
+    for g in model.config.active_groups:
         example_scene += [scene.tokens[g.name], scene.masks[g.name]]
-    planner_example = (
-        *example_scene,
-        torch.from_numpy(navi[:2]),
-        torch.from_numpy(ego[:2]),
-        torch.from_numpy(candidates[:2]),
-    )
-    export_graph(
-        PlannerGraph(model),
-        planner_example,
-        planner_inputs(model),
-        planner_outputs(model),
-        target / "planner.onnx",
-    )
+    planner_example = (*example_scene, *(torch.from_numpy(a[:2]) for a in (navi, ego, candidates)))
+    export_graph(PlannerGraph(model), planner_example, planner_inputs(model), planner_outputs(model),
+                 target / "planner.onnx")  # fmt: skip
     # The encoder's token counts are fixed by its architecture; only the batch is dynamic.
     export_graph(EncoderGraph(model), (torch.from_numpy(images[:2]),), encoder_inputs(model), encoder_outputs(model),
                  target / "encoder.onnx", dynamic_outputs=False)  # fmt: skip
     np.save(target / "vocabulary.npy", model.vocabulary.numpy().astype(np.float32))
     log.info("exported graphs in %.1f s", time.perf_counter() - start)
 
-    parity = {"source": "validation samples" if data else "seeded random scenes"}
-    parity["encoder"] = encoder_parity(model, target / "encoder.onnx", images)
-    parity["planner_fp32"] = planner_parity(
-        model, target / "planner.onnx", images, navi, ego, candidates, require_top1=True
-    )
-    files = {"planner": "planner.onnx", "encoder": "encoder.onnx", "vocabulary": "vocabulary.npy"}
-    if int8:
-        quantize_int8(target / "planner.onnx", target / "planner.int8.onnx")
-        parity["planner_int8"] = planner_parity(
-            model, target / "planner.int8.onnx", images, navi, ego, candidates, require_top1=False
-        )
-        files["planner_int8"] = "planner.int8.onnx"
-    if optimize:
-        for key in [k for k in files if k != "vocabulary"]:
-            dst = files[key].replace(".onnx", ".opt.onnx")
-            optimize_offline(target / files[key], target / dst)
-            files[f"{key}_optimized"] = dst
 
+def _gated_int8(
+    model: VADv2, target: Path, inputs: tuple, threshold: float, force: bool, files: dict[str, str]
+) -> PlannerParity:
+    """Quantises the planner and keeps the file (adds it to `files`) only if it passes the gate."""
+    quantize_int8(target / "planner.onnx", target / "planner.int8.onnx")
+    figures = planner_parity(model, target / "planner.int8.onnx", *inputs, False, threshold)
+    failures = figures.gate_failures()
+    if not failures or force:
+        files["planner_int8"] = "planner.int8.onnx"
+        figures = figures.model_copy(update={"forced": bool(failures)})
+    else:
+        (target / "planner.int8.onnx").unlink()
+    log.log(logging.WARNING if failures else logging.INFO, "int8 planner: %s",
+            "passes the parity gate" if not failures else
+            f"fails the parity gate ({'; '.join(failures)}): {'written anyway (--force)' if force else 'not written'}")  # fmt: skip
+    return figures
+
+
+def _write_manifest(model: VADv2, target: Path, name: str, version: str, checkpoint: Path, provenance: dict,
+                    files: dict[str, str], parity: Parity) -> None:  # fmt: skip
     import onnx
     import onnxruntime
 
-    manifest = {
-        "manifest_schema": MANIFEST_SCHEMA,
-        "name": name,
-        "version": version,
-        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "source_checkpoint": {
-            "path": str(checkpoint),
-            "sha256": sha256(checkpoint),
-            "provenance": _summary(provenance),
-        },
-        "config": config.to_dict(),
-        "navi_classes": list(config.navi_classes),
-        "ego_state_fields": list(config.ego_state_fields),
-        "scene_groups": [{"name": g.name, "size": g.size} for g in config.active_groups],
-        "vocabulary": {
-            "file": "vocabulary.npy",
-            "shape": [config.vocab_size, config.num_waypoints, 2],
-            "dtype": "float32",
-            "dt": config.dt,
-            "frame": "ego frame: x forward, y left, metres",
-        },  # fmt: skip
-        "planner": {"inputs": planner_inputs(model), "outputs": planner_outputs(model)},
-        "encoder": {"inputs": encoder_inputs(model), "outputs": encoder_outputs(model)},
-        "files": {
-            k: {"path": v, "sha256": sha256(target / v), "bytes": (target / v).stat().st_size}
-            for k, v in files.items()
-        },
-        "opset": OPSET,
-        "versions": {
+    entries = {k: FileEntry(path=v, sha256=sha256_file(target / v), bytes=(target / v).stat().st_size)
+               for k, v in files.items()}  # fmt: skip
+    Manifest(
+        name=name,
+        version=version,
+        created=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        checksum=Manifest.combined_checksum(entries),
+        source_checkpoint=SourceCheckpoint(
+            path=str(checkpoint), sha256=sha256_file(checkpoint), provenance=_summary(provenance)
+        ),
+        config=model.config,
+        planner=GraphSpec(inputs=planner_inputs(model), outputs=planner_outputs(model)),
+        encoder=GraphSpec(inputs=encoder_inputs(model), outputs=encoder_outputs(model)),
+        files=entries,
+        opset=OPSET,
+        versions={
             "torch": torch.__version__,
             "onnx": onnx.__version__,
             "onnxruntime": onnxruntime.__version__,
             "numpy": np.__version__,
-        },
-        "parity": parity,
-    }
-    # One checksum for the whole model: what the service reports with every plan.
-    manifest["checksum"] = hashlib.sha256(
-        "".join(f["sha256"] for f in manifest["files"].values()).encode()
-    ).hexdigest()
-    (target / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
-    return target
+        },  # fmt: skip
+        parity=parity,
+    ).write(target)
 
 
 def _summary(provenance: dict) -> dict:
@@ -234,16 +240,26 @@ def main(argv: list[str] | None = None) -> int:
                         help=f"checkpoint written by vadv2-train (default: the shipped {DEFAULT_CHECKPOINT.name})")  # fmt: skip
     parser.add_argument(
         "--out",
-        default="model_repository",
-        help="repository root; writes OUT/NAME/VERSION (default model_repository)",
+        default="runs/model_repository",
+        help="repository root; writes OUT/NAME/VERSION (default runs/model_repository)",
     )
     parser.add_argument("--name", default="vadv2", help="model name (default vadv2)")
     parser.add_argument("--version", help="version folder (default: one above the highest existing)")
     parser.add_argument(
-        "--int8",
-        action="store_true",
-        help="also write a dynamically quantised planner and its parity figures",
+        "--no-int8",
+        dest="int8",
+        action="store_false",
+        help="skip the dynamically quantised planner (by default it is measured, and written if it passes the parity gate)",
     )
+    parser.add_argument(
+        "--force",
+        action="store_true",
+        help="write a variant that fails the parity gate anyway (for study: the service still refuses to serve it)",
+    )
+    parser.add_argument(
+        "--threshold", type=float, default=DEFAULT_CONFIDENCE_THRESHOLD,
+        help=f"switching threshold at which parity counts flipped decisions (default {DEFAULT_CONFIDENCE_THRESHOLD})",
+    )  # fmt: skip
     parser.add_argument(
         "--optimize",
         action="store_true",
@@ -254,14 +270,14 @@ def main(argv: list[str] | None = None) -> int:
         help="vadv2-data folder: check parity on its validation samples (default: seeded random scenes)",
     )
     parser.add_argument(
-        "--parity-samples", type=int, default=64, help="samples for the parity check (default 64)"
+        "--parity-samples", type=int, default=256, help="samples for the parity checks and gate (default 256)"
     )
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     torch.set_num_threads(max(torch.get_num_threads(), 1))
     try:
         target = export(Path(args.checkpoint), Path(args.out), args.name, args.version, args.int8, args.optimize,
-                        Path(args.data) if args.data else None, args.parity_samples)  # fmt: skip
+                        Path(args.data) if args.data else None, args.parity_samples, args.force, args.threshold)  # fmt: skip
     except (CheckpointError, ParityError, FileExistsError, FileNotFoundError, ValueError) as exc:
         print(f"vadv2-export: error: {exc}", file=sys.stderr)  # noqa: T201
         return 2

@@ -7,7 +7,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from vadv2.models.features import FeatureSpec
+from vadv2.contract.features import FeatureSpec
+from vadv2.contract.manifest import DEFAULT_CONFIDENCE_THRESHOLD, NEAR_TIE, EncoderParity, PlannerParity
 from vadv2.models.model import VADv2
 
 
@@ -50,7 +51,7 @@ def _session(path: Path):
     return ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
 
 
-def encoder_parity(model: VADv2, path: Path, images: np.ndarray) -> dict:
+def encoder_parity(model: VADv2, path: Path, images: np.ndarray) -> EncoderParity:
     sess = _session(path)
     names = [o.name for o in sess.get_outputs()]
     with torch.no_grad():
@@ -63,7 +64,12 @@ def encoder_parity(model: VADv2, path: Path, images: np.ndarray) -> dict:
         )
     for k, v in pred.items():
         diffs[k] = float(np.abs(ort_out[k] - v.numpy()).max())
-    return {"samples": len(images), "max_abs_diff": diffs}
+    return EncoderParity(samples=len(images), max_abs_diff=diffs)
+
+
+def _softmax(x: np.ndarray) -> np.ndarray:
+    e = np.exp(x - x.max(axis=-1, keepdims=True))
+    return e / e.sum(axis=-1, keepdims=True)
 
 
 def planner_parity(
@@ -74,9 +80,12 @@ def planner_parity(
     ego: np.ndarray,
     candidates: np.ndarray,
     require_top1: bool,
-) -> dict:
-    """Scores the vocabulary with PyTorch and with the graph at `path` from the same (PyTorch)
-    scene tokens: max abs logit difference, top-1 agreement, top-10 overlap."""
+    threshold: float = DEFAULT_CONFIDENCE_THRESHOLD,
+) -> PlannerParity:
+    """Scores the vocabulary and the candidates with PyTorch and with the graph at `path` from the
+    same (PyTorch) scene tokens: logit differences, plain and near-tie-aware top-1 agreement, top-10
+    overlap, the top-1 probability's change and the switching decisions it flips at `threshold`.
+    Probabilities are over all N + K entries, as the service ranks them."""
     sess = _session(path)
     with torch.no_grad():
         scene, _ = model.scene_encoder(torch.from_numpy(images))
@@ -91,19 +100,29 @@ def planner_parity(
         feeds[f"{g.name}_tokens"] = scene.tokens[g.name].numpy()
         feeds[f"{g.name}_mask"] = scene.masks[g.name].numpy()
     logits, _, cand_logits, _ = sess.run(None, feeds)
-    top1 = float((logits.argmax(-1) == ref.argmax(-1)).mean())
+    p_ref = _softmax(np.concatenate([ref, ref_cand], axis=1).astype(np.float64))  # (S, N + K)
+    p_var = _softmax(np.concatenate([logits, cand_logits], axis=1).astype(np.float64))
+    rows = np.arange(len(images))
+    choice = p_var.argmax(-1)
+    top1_ref, top1_var = p_ref.max(-1), p_var.max(-1)
+    delta = np.abs(top1_var - top1_ref)
     k = min(10, logits.shape[1])
     top_ort, top_ref = np.argsort(-logits, axis=1)[:, :k], np.argsort(-ref, axis=1)[:, :k]
     overlap = np.array([len(set(a) & set(b)) for a, b in zip(top_ort, top_ref, strict=True)])
-    result = {
-        "samples": len(images),
-        "max_abs_logit_diff": float(np.abs(logits - ref).max()),
-        "candidate_max_abs_logit_diff": float(np.abs(cand_logits - ref_cand).max()),
-        "top1_agreement": top1,
-        "top10_overlap_mean": float(overlap.mean()),
-        "top10_overlap_min": int(overlap.min()),
-    }
-    if require_top1 and top1 < 1.0:
-        raise ParityError(f"{path.name}: top-1 agrees with PyTorch on only {top1:.1%} of {len(images)} samples "
-                          f"(max abs logit diff {result['max_abs_logit_diff']:.2e}); refusing to write a model that plans differently")  # fmt: skip
+    result = PlannerParity(
+        samples=len(images),
+        max_abs_logit_diff=float(np.abs(logits - ref).max()),
+        candidate_max_abs_logit_diff=float(np.abs(cand_logits - ref_cand).max()),
+        top1_agreement=float((choice == p_ref.argmax(-1)).mean()),
+        near_tie_agreement=float((p_ref[rows, choice] >= NEAR_TIE * top1_ref).mean()),
+        top10_overlap_mean=float(overlap.mean()),
+        top10_overlap_min=int(overlap.min()),
+        delta_top1_probability_p50=float(np.percentile(delta, 50)),
+        delta_top1_probability_p99=float(np.percentile(delta, 99)),
+        decision_flips=float(((top1_ref < threshold) != (top1_var < threshold)).mean()),
+        threshold=threshold,
+    )
+    if require_top1 and result.top1_agreement < 1.0:
+        raise ParityError(f"{path.name}: top-1 agrees with PyTorch on only {result.top1_agreement:.1%} of {len(images)} samples "
+                          f"(max abs logit diff {result.max_abs_logit_diff:.2e}); refusing to write a model that plans differently")  # fmt: skip
     return result

@@ -22,12 +22,14 @@ from pydantic import TypeAdapter
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
 
+from vadv2.contract.features import InputError
+
 from .batcher import Batcher, DeadlineExceeded, Overloaded, Pending
 from .decoding import SAFETENSORS, Decoder, decode_plan_body, read_body, unless_disconnected
 from .engine import Engine
 from .errors import ServiceError, error_response
 from .metrics import Metrics
-from .pipeline import InputError, encode
+from .pipeline import PlanJob, encode
 from .protocol import (
     ErrorEnvelope,
     GroupSpec,
@@ -94,6 +96,52 @@ class State:
             )
         for p in batch:
             m.queue_wait.observe(max(started - p.job.arrival - p.job.decode_ms / 1000.0, 0.0))
+
+    async def run(self, request: Request, jobs: list[PlanJob], field: str) -> list[tuple[dict, float]]:
+        """decode -> **admit -> submit -> wait** -> encode: the steps /plan and v2 share, so both
+        refuse alike. Admission refuses now (429) what would expire in the queue; a full queue is
+        429 with none of the jobs left queued; a missed deadline 504; non-finite scores 422 on `field`.
+        Returns (row, started) per job."""
+        wait, deadline = self.drain_estimate_s(), min(j.deadline for j in jobs)
+        # 1.2: margin for the estimate's own error; a refused request costs a retry, a late one a 504.
+        if (
+            self.batcher.depth()
+            and time.monotonic() + 1.2 * (wait + len(jobs) * self.batch_seconds) > deadline
+        ):
+            self.metrics.rejections.labels("would_miss_deadline").inc()
+            raise ServiceError(429, "overloaded", f"estimated queue wait {wait * 1000:.0f} ms would miss the deadline",
+                               retry_after=wait)  # fmt: skip
+        futures = []
+        for job in jobs:
+            try:
+                futures.append(self.batcher.submit(job))
+            except Overloaded as exc:
+                for f in futures:  # the rows already queued are dropped by the batcher, not run
+                    f.cancel()
+                self.metrics.rejections.labels("queue_full").inc()
+                raise ServiceError(429, "overloaded", str(exc), retry_after=wait) from None
+        self.metrics.queue_depth.set(self.batcher.depth())
+        try:
+            results = await unless_disconnected(
+                request,
+                asyncio.wait_for(asyncio.gather(*futures), timeout=max(deadline - time.monotonic(), 0) + 5.0),
+            )
+        except (DeadlineExceeded, asyncio.TimeoutError) as exc:
+            raise ServiceError(504, "deadline_exceeded", str(exc) or "deadline exceeded") from None
+        finally:
+            self.metrics.queue_depth.set(self.batcher.depth())
+        if time.monotonic() > deadline:
+            self.metrics.rejections.labels("deadline").inc()
+            raise ServiceError(504, "deadline_exceeded", "the plan was computed after the request's deadline")
+        for row, _ in results:
+            if (
+                not np.isfinite(row["probabilities"]).all()
+                or not np.isfinite(row["candidate_probabilities"]).all()
+            ):
+                raise ServiceError(
+                    422, "validation_error", "the inputs drove the planner to non-finite scores", field
+                )
+        return results
 
     def on_expired(self, _: Pending) -> None:
         self.metrics.rejections.labels("deadline").inc()
@@ -209,7 +257,8 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
         )
         warm = state.engine.warm_up(settings.warmup_runs)
         info = state.engine.info
-        state.metrics.model_info.info({"name": info.name, "version": info.version, "checksum": info.checksum})
+        state.metrics.model_info.info({"name": info.name, "version": info.version, "checksum": info.checksum,
+                                       "planner_variant": state.engine.planner_variant})  # fmt: skip
         state.batcher = Batcher(state.engine, settings.max_batch_size, settings.max_queue_delay_ms, settings.max_queue_size,
                                 on_batch=state.on_batch, on_expired=state.on_expired, on_dropped=state.on_dropped)  # fmt: skip
         state.batcher.start()
@@ -217,8 +266,8 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
         await asyncio.to_thread(state.decoder.warm_up)
         state.startup_seconds = time.perf_counter() - start
         state.ready = True
-        log.info("serving %s v%s from %s (warm-up %.2f s, ready in %.2f s)", info.name, info.version, settings.model_dir,
-                 warm, state.startup_seconds)  # fmt: skip
+        log.info("serving %s v%s (%s planner) from %s (warm-up %.2f s, ready in %.2f s)", info.name, info.version,
+                 state.engine.planner_variant, settings.model_dir, warm, state.startup_seconds)  # fmt: skip
         yield
         state.ready = False
         await asyncio.to_thread(state.batcher.drain, 30.0)
@@ -293,42 +342,7 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
             job = await unless_disconnected(request, st.decoder.run(decode_plan_body, body, ctype, arrival))
         except InputError as exc:
             raise ServiceError.from_input(exc) from None
-        wait = st.drain_estimate_s()
-        # 1.2: margin for the estimate's own error; a refused request costs a retry, a late one a 504.
-        if st.batcher.depth() and time.monotonic() + 1.2 * (wait + st.batch_seconds) > job.deadline:
-            # Admission control: a request that would expire in the queue is refused now (429,
-            # retry later) instead of waiting to become a 504.
-            st.metrics.rejections.labels("would_miss_deadline").inc()
-            raise ServiceError(
-                429,
-                "overloaded",
-                f"estimated queue wait {wait * 1000:.0f} ms would miss the deadline",
-                retry_after=wait,
-            )
-        try:
-            future = st.batcher.submit(job)
-        except Overloaded as exc:
-            st.metrics.rejections.labels("queue_full").inc()
-            raise ServiceError(429, "overloaded", str(exc), retry_after=wait) from None
-        st.metrics.queue_depth.set(st.batcher.depth())
-        try:
-            row, started = await unless_disconnected(
-                request, asyncio.wait_for(future, timeout=max(job.deadline - time.monotonic(), 0) + 5.0)
-            )
-        except (DeadlineExceeded, asyncio.TimeoutError) as exc:
-            raise ServiceError(504, "deadline_exceeded", str(exc) or "deadline exceeded") from None
-        finally:
-            st.metrics.queue_depth.set(st.batcher.depth())
-        if time.monotonic() > job.deadline:
-            st.metrics.rejections.labels("deadline").inc()
-            raise ServiceError(504, "deadline_exceeded", "the plan was computed after the request's deadline")
-        if (
-            not np.isfinite(row["probabilities"]).all()
-            or not np.isfinite(row["candidate_probabilities"]).all()
-        ):
-            raise ServiceError(
-                422, "validation_error", "the inputs drove the planner to non-finite scores", "scene"
-            )
+        [(row, started)] = await st.run(request, [job], "scene")
         response = encode(job, row, st.engine.info, started)
         st.metrics.decisions.labels(response.decision.planner).inc()
         log.info("plan", extra={"request_id": job.request_id, "decision": response.decision.planner, "top1": response.confidence.top1,
@@ -363,8 +377,8 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
             num_waypoints=info.vocabulary.shape[1], dt=info.dt, navi_classes=list(info.spec.navi_classes),
             ego_state_fields=list(info.spec.ego_state_fields),
             scene_groups=[GroupSpec(name=g, default_size=s, d_model=info.d_model) for g, s in info.groups],
-            image_shape=list(info.spec.image_shape), config=m["config"], planner_inputs=m["planner"]["inputs"], encoder_inputs=m["encoder"]["inputs"],
-            parity=m.get("parity", {}), vocabulary=info.vocabulary.tolist() if vocabulary else None,
+            image_shape=list(info.spec.image_shape), config=m.config.to_dict(), planner_inputs=m.planner.inputs, encoder_inputs=m.encoder.inputs,
+            planner_variant=st.engine.planner_variant, parity=m.parity, vocabulary=info.vocabulary.tolist() if vocabulary else None,
         )  # fmt: skip
 
     app.include_router(build_router(get_state))

@@ -29,12 +29,14 @@ from typing import TypeVar
 from pydantic import TypeAdapter, ValidationError
 from starlette.requests import ClientDisconnect, Request
 
+from vadv2.contract.features import InputError
+
 from .engine import ModelInfo
 from .errors import ServiceError
-from .pipeline import InputError, PlanJob, decode
+from .pipeline import PlanJob, decode
 from .protocol import PLAN_FORMS, PlanBody, PlanRequest
 from .settings import Settings
-from .tensors import TensorError, read_safetensors
+from .tensors import read_safetensors
 
 log = logging.getLogger("vadv2.service")
 
@@ -106,12 +108,7 @@ def decode_plan_body(
             raise validation_error(exc) from None
         return decode(req, {}, info, settings, arrival)
     if ctype == SAFETENSORS:
-        try:
-            tensors, metadata = read_safetensors(
-                body, tensor_names(info), max_elements=settings.max_body_bytes
-            )
-        except TensorError as exc:
-            raise InputError(exc.field, exc.message) from None
+        tensors, metadata = read_safetensors(body, tensor_names(info), max_elements=settings.max_body_bytes)
         fields = {}
         for key, text in metadata.items():
             try:

@@ -3,8 +3,6 @@ the encoder and planner graphs on batches. No torch here."""
 
 from __future__ import annotations
 
-import hashlib
-import json
 import logging
 import time
 from dataclasses import dataclass
@@ -13,7 +11,8 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from vadv2.models.features import FeatureSpec
+from vadv2.contract.features import FeatureSpec
+from vadv2.contract.manifest import Manifest, ManifestError
 
 log = logging.getLogger("vadv2.service")
 
@@ -22,100 +21,81 @@ class ModelDirError(ValueError):
     """The model directory is missing files, has wrong checksums, or is not a vadv2 export."""
 
 
-def sha256_file(path: Path) -> str:
-    """The checksum the manifest records for every file (the exporter writes it, we check it)."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 @dataclass
 class ModelInfo:
-    name: str
-    version: str
-    checksum: str
-    manifest: dict
+    manifest: Manifest
     vocabulary: np.ndarray  # (N, T, 2) float32
     spec: FeatureSpec
     groups: list[tuple[str, int]]  # (name, default size) in cascade order
-    d_model: int
-    dt: float
+
+    @property
+    def name(self) -> str:
+        return self.manifest.name
+
+    @property
+    def version(self) -> str:
+        return self.manifest.version
+
+    @property
+    def checksum(self) -> str:
+        return self.manifest.checksum
+
+    @property
+    def d_model(self) -> int:
+        return self.manifest.config.d_model
+
+    @property
+    def dt(self) -> float:
+        return self.manifest.config.dt
 
 
 def load_manifest(model_dir: Path) -> ModelInfo:
     """Reads and checks a model directory; every problem is a ModelDirError naming the file."""
-    path = model_dir / "manifest.json"
     try:
-        manifest = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
-        raise ModelDirError(f"{path}: cannot read manifest ({exc})") from None
-    if not isinstance(manifest, dict):
-        raise ModelDirError(f"{path}: not a vadv2-export manifest (not a JSON object)")
-    for key in ("name", "version", "files", "config", "checksum", "scene_groups", "planner", "encoder"):
-        if key not in manifest:
-            raise ModelDirError(f"{path}: not a vadv2-export manifest (no {key!r})")
-    try:
-        for key, entry in manifest["files"].items():
-            file = model_dir / entry["path"]
-            if not file.is_file():
-                raise ModelDirError(f"{model_dir}: {key} file {entry['path']} is missing")
-            if sha256_file(file) != entry["sha256"]:
-                raise ModelDirError(
-                    f"{model_dir}: {entry['path']} does not match its manifest checksum (corrupt or replaced)"
-                )
-        config = manifest["config"]
-        vocab_path = model_dir / manifest["files"]["vocabulary"]["path"]
-        groups = [(g["name"], int(g["size"])) for g in manifest["scene_groups"]]
-        spec = FeatureSpec.from_config(config)
-        d_model, dt = int(config["d_model"]), float(config["dt"])
-    except ModelDirError:
-        raise
-    except (KeyError, TypeError, ValueError, AttributeError) as exc:
-        raise ModelDirError(
-            f"{path}: malformed vadv2-export manifest ({type(exc).__name__}: {exc})"
-        ) from None
+        manifest = Manifest.load(model_dir)
+    except ManifestError as exc:
+        raise ModelDirError(str(exc)) from None
+    config = manifest.config
+    vocab_path = model_dir / manifest.path_of("vocabulary")
     try:
         vocabulary = np.load(vocab_path, allow_pickle=False).astype(np.float32)
     except (OSError, ValueError, TypeError) as exc:  # a pickled or truncated file, or not an array
         raise ModelDirError(
             f"{vocab_path}: not a plain numpy array ({str(exc).splitlines()[0][:200]})"
         ) from None
-    if vocabulary.ndim != 3 or vocabulary.shape[2] != 2 or not len(vocabulary):
+    expected = (config.vocab_size, config.num_waypoints, 2)
+    if vocabulary.shape != expected:
         raise ModelDirError(
-            f"{vocab_path}: expected an (N, T, 2) vocabulary, got shape {list(vocabulary.shape)}"
+            f"{vocab_path}: expected a {list(expected)} vocabulary, got shape {list(vocabulary.shape)}"
         )
+    groups = [(g.name, g.size) for g in config.active_groups]
     return ModelInfo(
-        name=manifest["name"], version=str(manifest["version"]), checksum=manifest["checksum"], manifest=manifest,
-        vocabulary=vocabulary, spec=spec, groups=groups, d_model=d_model, dt=dt,
-    )  # fmt: skip
+        manifest=manifest, vocabulary=vocabulary, spec=FeatureSpec.from_config(config), groups=groups
+    )
 
 
 class Engine:
     def __init__(self, model_dir: Path, threads: int, planner_variant: str = "fp32"):
         self.info = load_manifest(model_dir)
-        files = self.info.manifest["files"]
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = threads
         opts.inter_op_num_threads = 1
         opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
 
-        def pick(key: str) -> str:
-            # Prefer the offline-optimised graph: it was optimised at export, so start-up skips it.
-            return files[f"{key}_optimized"]["path"] if f"{key}_optimized" in files else files[key]["path"]
-
-        planner_key = "planner" if planner_variant == "fp32" else "planner_int8"
-        if planner_key not in files:
-            raise ModelDirError(
-                f"{model_dir}: no {planner_variant} planner in this export (re-export with --int8)"
-            )
+        manifest = self.info.manifest
+        if planner_variant == "auto":  # the fastest graph that passed its parity gate
+            planner_variant = "int8" if manifest.variant_problem("int8") is None else "fp32"
+        problem = manifest.variant_problem(planner_variant)
+        if problem:
+            raise ModelDirError(f"{model_dir}: {problem}; serve --planner-variant fp32")
+        self.planner_variant = planner_variant
+        planner_key = "planner" if planner_variant == "fp32" else f"planner_{planner_variant}"
         try:
             self.planner = ort.InferenceSession(
-                str(model_dir / pick(planner_key)), opts, providers=["CPUExecutionProvider"]
+                str(model_dir / manifest.path_of(planner_key)), opts, providers=["CPUExecutionProvider"]
             )
             self.encoder = ort.InferenceSession(
-                str(model_dir / pick("encoder")), opts, providers=["CPUExecutionProvider"]
+                str(model_dir / manifest.path_of("encoder")), opts, providers=["CPUExecutionProvider"]
             )
         except Exception as exc:  # onnxruntime raises its own untyped errors for bad graphs
             raise ModelDirError(

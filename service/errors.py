@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from fastapi.responses import JSONResponse
 
-from .pipeline import InputError
+from vadv2.contract.features import InputError
+
 from .protocol import ErrorBody, ErrorEnvelope
 
 MAX_MESSAGE_CHARS = 500  # messages quote client input (a navi string, a dtype); bound what we echo

@@ -4,7 +4,6 @@ testable without a server."""
 
 from __future__ import annotations
 
-import io
 import math
 import time
 import uuid
@@ -13,8 +12,8 @@ from typing import Any
 
 import numpy as np
 
-from vadv2.models.conflict import MAP_AHEAD, perceived_conflicts
-from vadv2.models.features import FeatureError
+from vadv2.contract.conflict import MAP_AHEAD, perceived_conflicts
+from vadv2.contract.features import InputError
 
 from .engine import Engine, ModelInfo
 from .protocol import (
@@ -33,18 +32,7 @@ from .protocol import (
     Waypoint,
 )
 from .settings import Settings
-from .tensors import TensorError, from_json_value
-
-
-class InputError(ValueError):
-    """A 4xx-worthy problem with one field of a request (`type_` is the envelope's error type)."""
-
-    def __init__(self, field: str | None, message: str, status: int = 422, type_: str = "validation_error"):
-        super().__init__(f"{field}: {message}" if field else message)
-        self.field, self.message, self.status, self.type = field, message, status, type_
-
-    def __reduce__(self):  # picklable with all its arguments: decoding runs in worker processes
-        return type(self), (self.field, self.message, self.status, self.type)
+from .tensors import from_image, from_json_value
 
 
 @dataclass
@@ -77,10 +65,7 @@ def parse_array(
 ) -> np.ndarray:
     if isinstance(value, B64Tensor):  # validated by pydantic; decoded (and shape-checked) here
         value = value.model_dump()
-    try:
-        arr = value if isinstance(value, np.ndarray) else from_json_value(name, value, dtype, max_elements)
-    except TensorError as exc:
-        raise InputError(exc.field, exc.message) from None
+    arr = value if isinstance(value, np.ndarray) else from_json_value(name, value, dtype, max_elements)
     if arr.ndim != ndim:
         raise InputError(name, f"expected {ndim} dimensions, got shape {list(arr.shape)}")
     if dtype == "bool":
@@ -163,48 +148,9 @@ def _images(info: ModelInfo, value: Any) -> np.ndarray:
                 "images", f"expected {spec.image_history} encoded frames (oldest first), got {len(value)}"
             )
         return np.stack(
-            [
-                _decode_image(f"images[{i}]", v, spec.image_height, spec.image_width)
-                for i, v in enumerate(value)
-            ]
+            [from_image(f"images[{i}]", v, spec.image_height, spec.image_width) for i, v in enumerate(value)]
         )
-    arr = parse_array("images", value, "uint8", 3)
-    try:
-        return spec.images(arr)
-    except FeatureError as exc:
-        raise InputError(exc.field, exc.message) from None
-
-
-def _decode_image(name: str, b64: str, height: int, width: int) -> np.ndarray:
-    import base64
-    import binascii
-
-    from PIL import Image, UnidentifiedImageError
-
-    try:
-        if not isinstance(b64, str):
-            raise InputError(name, "expected a base64 string")
-        raw = base64.b64decode(b64, validate=True)
-        with Image.open(io.BytesIO(raw)) as img:
-            if img.format not in ("PNG", "JPEG"):
-                raise InputError(name, f"expected a PNG or JPEG image, got {img.format}")
-            if img.size != (width, height):
-                raise InputError(
-                    name,
-                    f"expected a {width}x{height} (width x height) image, got {img.size[0]}x{img.size[1]}",
-                )
-            return np.asarray(img.convert("L"), dtype=np.uint8)
-    except (binascii.Error, ValueError) as exc:
-        if isinstance(exc, InputError):
-            raise
-        raise InputError(name, "not valid base64") from None
-    except Image.DecompressionBombError:
-        # Raised by Image.open itself for a header claiming a huge size, before our size check.
-        raise InputError(
-            name, f"expected a {width}x{height} image; this one claims far more pixels"
-        ) from None
-    except (UnidentifiedImageError, OSError, SyntaxError):
-        raise InputError(name, "corrupt or unreadable image data") from None
+    return spec.images(parse_array("images", value, "uint8", 3))
 
 
 def parse_navi(info: ModelInfo, value: Any) -> np.ndarray:
@@ -219,10 +165,7 @@ def parse_navi(info: ModelInfo, value: Any) -> np.ndarray:
                 f"a one-hot navi must have {c} non-negative entries summing to 1 ({list(info.spec.navi_classes)})",
             )
         return v
-    try:
-        return info.spec.navi(value)
-    except FeatureError as exc:
-        raise InputError(exc.field, exc.message) from None
+    return info.spec.navi(value)
 
 
 def decode(
@@ -256,10 +199,7 @@ def decode(
             "rule_filter",
             "needs images: it checks trajectories against the encoder's predicted agents and lanes",
         )
-    try:
-        ego = info.spec.ego_state(arrays.get("ego_state", req.ego_state))
-    except FeatureError as exc:
-        raise InputError(exc.field, exc.message) from None
+    ego = info.spec.ego_state(arrays.get("ego_state", req.ego_state))
     if np.abs(ego).max(initial=0) > MAX_INPUT_ABS:
         raise InputError("ego_state", f"values beyond +-{MAX_INPUT_ABS:g}")
     t = info.vocabulary.shape[1]

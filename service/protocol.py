@@ -17,6 +17,8 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Discriminator, Field, Strict, Tag
 
+from vadv2.contract.manifest import Parity, TensorSpec
+
 # Limits that are part of the contract: the server refuses beyond them, the schema says so.
 MAX_TOKENS_PER_GROUP = 1024
 MAX_INPUT_ABS = 1e4  # scene tokens and ego state: layer-normalised features and SI units, far below this
@@ -236,9 +238,14 @@ class ModelSummary(BaseModel):
     scene_groups: list[GroupSpec]
     image_shape: list[int] = Field(description="(history, H, W) uint8 sensor stack")
     config: dict = Field(description="the model's VADv2Config (sensor layout, vocabulary and decoder sizes)")
-    planner_inputs: list[dict]
-    encoder_inputs: list[dict]
-    parity: dict
+    planner_inputs: list[TensorSpec]
+    encoder_inputs: list[TensorSpec]
+    planner_variant: str = Field(
+        description="the planner graph being served: fp32, or a variant that passed its parity gate"
+    )
+    parity: Parity = Field(
+        description="the exporter's figures: each graph against PyTorch, and the variants' gate checks"
+    )
     vocabulary: list | None = Field(None, description="(N, T, 2) trajectories, with ?vocabulary=true")
 
 

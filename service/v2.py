@@ -11,7 +11,6 @@ the same way.
 
 from __future__ import annotations
 
-import asyncio
 import json
 import time
 
@@ -20,10 +19,12 @@ from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse, Response
 from pydantic import ValidationError
 
-from .batcher import DeadlineExceeded, Overloaded
+from vadv2.contract.features import InputError
+from vadv2.contract.manifest import DTYPES
+
 from .decoding import parse_json, read_body, unless_disconnected, validation_error
 from .errors import ServiceError
-from .pipeline import InputError, PlanJob, parse_array, parse_navi, parse_scene_group
+from .pipeline import PlanJob, parse_array, parse_navi, parse_scene_group
 from .protocol import (
     MAX_COORD_M,
     MAX_INPUT_ABS,
@@ -34,7 +35,7 @@ from .protocol import (
     V2Tensor,
     V2TensorMeta,
 )
-from .tensors import TensorError, element_count
+from .tensors import element_count
 
 V2_DTYPES = {
     "BOOL": "?",
@@ -79,10 +80,11 @@ def build_router(get_state) -> APIRouter:
     @router.get("/models/{name}", response_model=V2ModelMetadata)
     async def metadata(name: str, request: Request) -> V2ModelMetadata:
         info = check_model(get_state(request), name)
-        m = info.manifest["planner"]
-        meta = [V2TensorMeta(name=s["name"], datatype=V2_NAMES[np.dtype(_np_dtype(s["dtype"]))], shape=_shape(s["shape"]))
-                for s in m["inputs"]]  # fmt: skip
-        outs = [V2TensorMeta(name=s["name"], datatype="FP32", shape=_shape(s["shape"])) for s in m["outputs"]]
+        m = info.manifest.planner
+        meta = [V2TensorMeta(name=s.name, datatype=V2_NAMES[np.dtype(DTYPES[s.dtype])], shape=_shape(s.shape))
+                for s in m.inputs]  # fmt: skip
+        outs = [V2TensorMeta(name=s.name, datatype=V2_NAMES[np.dtype(DTYPES[s.dtype])], shape=_shape(s.shape))
+                for s in m.outputs]  # fmt: skip
         return V2ModelMetadata(
             name=info.name, versions=[info.version], platform="onnxruntime_onnx", inputs=meta, outputs=outs
         )
@@ -112,32 +114,11 @@ def build_router(get_state) -> APIRouter:
             )
         except InputError as exc:
             raise ServiceError.from_input(exc) from None
-        futures = []
-        for job in jobs:
-            try:
-                futures.append(st.batcher.submit(job))
-            except Overloaded as exc:
-                for f in futures:  # the rows already queued are dropped by the batcher, not run
-                    f.cancel()
-                st.metrics.rejections.labels("queue_full").inc()
-                raise ServiceError(429, "overloaded", str(exc), retry_after=st.drain_estimate_s()) from None
-        try:
-            rows = [r for r, _ in await unless_disconnected(request, asyncio.gather(*futures))]
-        except DeadlineExceeded as exc:
-            raise ServiceError(504, "deadline_exceeded", str(exc)) from None
-        # Anything else (an onnxruntime failure) is an internal error: the generic 500 handler.
+        rows = [row for row, _ in await st.run(request, jobs, "inputs")]
         outputs = {k: np.stack([r[k] for r in rows]) for k in OUTPUTS}
-        if not all(np.isfinite(v).all() for v in outputs.values()):
-            raise ServiceError(
-                422, "validation_error", "the inputs drove the planner to non-finite scores", "inputs"
-            )
         return _encode(info, request_id, outputs, wanted)
 
     return router
-
-
-def _np_dtype(manifest_dtype: str) -> str:
-    return {"float32": "<f4", "bool": "?", "uint8": "u1"}[manifest_dtype]
 
 
 def decode_v2_body(body: bytes, header_length: str | None, arrival: float, *, info, settings):
@@ -177,10 +158,7 @@ def _decode_inputs(req: V2InferRequest, binary: memoryview, max_elements: int) -
             raise InputError(
                 t.name, f"datatype {t.datatype!r} not supported; expected one of {sorted(V2_DTYPES)}"
             )
-        try:
-            count = element_count(t.name, t.shape, max_elements)
-        except TensorError as exc:
-            raise InputError(exc.field, exc.message) from None
+        count = element_count(t.name, t.shape, max_elements)
         size = (t.parameters or {}).get("binary_data_size")
         if size is not None:
             nbytes = count * np.dtype(dtype).itemsize

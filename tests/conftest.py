@@ -66,7 +66,7 @@ def random_vocabulary(config, seed: int = 0) -> np.ndarray:
 
 @pytest.fixture
 def tiny():
-    from vadv2.models.config import tiny_config
+    from vadv2.contract.config import tiny_config
 
     return tiny_config()
 
@@ -113,13 +113,23 @@ def tiny_checkpoint(tiny_run):
 
 @pytest.fixture(scope="session")
 def tiny_model_dir(tiny_checkpoint, tiny_data, tmp_path_factory):
-    """The tiny checkpoint exported by vadv2-export (with int8 and offline-optimised graphs)."""
+    """The tiny checkpoint exported by vadv2-export (with the int8 planner written even below its parity gate, and offline-optimised graphs)."""
     from vadv2.exporter.export import main as export_main
 
     out = tmp_path_factory.mktemp("repo")
     assert (
         export_main(
-            [str(tiny_checkpoint), "--out", str(out), "--int8", "--optimize", "--data", str(tiny_data)]
+            [
+                str(tiny_checkpoint),
+                "--out",
+                str(out),
+                "--force",
+                "--optimize",
+                "--data",
+                str(tiny_data),
+                "--parity-samples",
+                "64",
+            ]
         )
         == 0
     )

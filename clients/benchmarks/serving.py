@@ -26,6 +26,8 @@ import httpx
 import numpy as np
 from vadv2_client.loadtest import make_payloads, run_closed, run_open, summarize
 
+from vadv2.contract.manifest import Manifest
+
 NAIVE_APP = textwrap.dedent("""
     import os, torch, numpy as np
     from fastapi import FastAPI, Request
@@ -88,21 +90,20 @@ def bare(model_dir: Path, threads: int, duration: float, rates: list[float]) -> 
     """The planner session in-process, one request at a time, on the service's inputs."""
     import onnxruntime as ort
 
-    manifest = json.loads((model_dir / "manifest.json").read_text())
-    files = manifest["files"]
+    manifest = Manifest.load(model_dir)
+    c = manifest.config
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = threads
-    sess = ort.InferenceSession(str(model_dir / files.get("planner_optimized", files["planner"])["path"]), opts,
-                                providers=["CPUExecutionProvider"])  # fmt: skip
+    sess = ort.InferenceSession(
+        str(model_dir / manifest.path_of("planner")), opts, providers=["CPUExecutionProvider"]
+    )
     rng = np.random.default_rng(0)
-    feeds = {"navi": np.eye(len(manifest["navi_classes"]), dtype=np.float32)[:1],
-             "ego_state": np.array([[22.0] + [0.0] * (len(manifest["ego_state_fields"]) - 1)], np.float32),
-             "candidates": np.zeros((1, 0, manifest["config"]["num_waypoints"], 2), np.float32)}  # fmt: skip
-    for g in manifest["scene_groups"]:
-        feeds[f"{g['name']}_tokens"] = rng.normal(size=(1, g["size"], manifest["config"]["d_model"])).astype(
-            np.float32
-        )
-        feeds[f"{g['name']}_mask"] = np.ones((1, g["size"]), bool)
+    feeds = {"navi": np.eye(len(c.navi_classes), dtype=np.float32)[:1],
+             "ego_state": np.array([[22.0] + [0.0] * (len(c.ego_state_fields) - 1)], np.float32),
+             "candidates": np.zeros((1, 0, c.num_waypoints, 2), np.float32)}  # fmt: skip
+    for g in c.active_groups:
+        feeds[f"{g.name}_tokens"] = rng.normal(size=(1, g.size, c.d_model)).astype(np.float32)
+        feeds[f"{g.name}_mask"] = np.ones((1, g.size), bool)
     for _ in range(5):
         sess.run(None, feeds)
     times, t0 = [], time.perf_counter()
@@ -136,7 +137,7 @@ def main() -> int:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--duration", type=float, default=15.0)
     p.add_argument("--concurrency", type=int, default=8)
-    p.add_argument("--out", default="serving.json")
+    p.add_argument("--out", default="runs/serving.json", help="JSON figures (default runs/serving.json)")
     args = p.parse_args()
     env = {**os.environ, "OMP_NUM_THREADS": str(args.threads)}
     results = {}
@@ -156,6 +157,7 @@ def main() -> int:
         ours.wait()
     sat = results["vadv2-serve"]["saturation_rps"]
     rates = [0.5 * sat, 0.8 * sat]
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     app_file = Path(args.out).resolve().parent / "vadv2_naive_torch_app.py"
     app_file.write_text(NAIVE_APP)
     naive = subprocess.Popen([sys.executable, "-m", "uvicorn", "--app-dir", str(app_file.parent), f"{app_file.stem}:app",

@@ -1,7 +1,8 @@
 """The SDK against a real vadv2-serve on loopback."""
 
 import asyncio
-import io
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -128,4 +129,13 @@ def test_client_installs_without_torch_or_onnxruntime():
         if "extra ==" not in r
     }
     assert names == {"httpx", "numpy"}
-    assert io  # the module imports nothing heavy
+    # Importing the SDK must pull in none of the server's heavy stack (a fresh interpreter, so
+    # nothing this test session already imported can hide it).
+    probe = (
+        "import sys, vadv2_client; print(sorted(m for m in ('torch','onnxruntime','vadv2') "
+        "if m in sys.modules or any(k.startswith(m + '.') for k in sys.modules)))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", probe], capture_output=True, text=True, timeout=60, check=True
+    )
+    assert out.stdout.strip() == "[]", out.stdout + out.stderr

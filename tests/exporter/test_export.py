@@ -6,9 +6,9 @@ import onnxruntime as ort
 import pytest
 import torch
 
+from vadv2.contract.manifest import Manifest, sha256_file
 from vadv2.exporter.export import main as export_main
 from vadv2.models.checkpoint import load_checkpoint
-from vadv2.service.engine import sha256_file as sha256
 
 
 @pytest.fixture(scope="module")
@@ -33,30 +33,38 @@ def _ancestors(graph, node_name_to_node, output_names, input_names):
 
 
 def test_directory_layout_and_manifest(exported, tiny_checkpoint):
-    manifest = json.loads((exported / "manifest.json").read_text())
-    assert manifest["name"] == "vadv2" and manifest["version"] == "1"
-    for key in ("planner", "encoder", "vocabulary", "planner_int8", "planner_optimized", "encoder_optimized"):
-        entry = manifest["files"][key]
-        assert sha256(exported / entry["path"]) == entry["sha256"]
-    assert manifest["source_checkpoint"]["sha256"] == sha256(tiny_checkpoint)
-    assert manifest["ego_state_fields"][0] == "speed" and "follow_lane" in manifest["navi_classes"]
-    assert {s["name"] for s in manifest["planner"]["inputs"]} >= {
+    manifest = Manifest.load(exported)  # checks every file against its checksum
+    assert manifest.name == "vadv2" and manifest.version == "1"
+    assert set(manifest.files) >= {
+        "planner",
+        "encoder",
+        "vocabulary",
+        "planner_int8",
+        "planner_optimized",
+        "encoder_optimized",
+    }
+    assert manifest.source_checkpoint.sha256 == sha256_file(tiny_checkpoint)
+    model, _ = load_checkpoint(tiny_checkpoint)
+    assert manifest.config == model.config  # each fact once: classes, fields and groups come from here
+    assert "scene_groups" not in json.loads((exported / "manifest.json").read_text())
+    assert {s.name for s in manifest.planner.inputs} >= {
         "agent_tokens",
         "agent_mask",
         "navi",
         "ego_state",
         "candidates",
     }
-    assert manifest["versions"]["onnxruntime"] and manifest["opset"] >= 17
-    parity = manifest["parity"]
-    assert parity["source"] == "validation samples"
-    assert (
-        parity["planner_fp32"]["top1_agreement"] == 1.0
-        and parity["planner_fp32"]["max_abs_logit_diff"] < 1e-3
-    )
-    assert 0 <= parity["planner_int8"]["top1_agreement"] <= 1
+    assert manifest.versions["onnxruntime"] and manifest.opset >= 17
+    parity = manifest.parity
+    assert parity.source == "validation samples"
+    fp32 = parity.planner_fp32
+    assert fp32.top1_agreement == 1.0 and fp32.max_abs_logit_diff < 1e-3 and not fp32.gate_failures()
+    assert fp32.samples == parity.encoder.samples > 0 and fp32.delta_top1_probability_p99 < 1e-4
+    assert fp32.decision_flips == 0
+    int8 = parity.planner_int8  # written with --force; the figures say whether it passed the gate
+    assert 0 <= int8.top1_agreement <= int8.near_tie_agreement <= 1
+    assert int8.forced == bool(int8.gate_failures())
     vocab = np.load(exported / "vocabulary.npy")
-    model, _ = load_checkpoint(tiny_checkpoint)
     np.testing.assert_array_equal(vocab, model.vocabulary.numpy())
 
 
@@ -134,3 +142,20 @@ def test_bad_inputs_give_one_line_and_nonzero_exit(tmp_path, capsys, tiny_checkp
     assert export_main([str(tiny_checkpoint), "--out", str(tmp_path), "--version", "7"]) == 0
     assert export_main([str(tiny_checkpoint), "--out", str(tmp_path), "--version", "7"]) == 2
     assert "already exists" in capsys.readouterr().err
+
+
+def test_int8_is_written_only_where_it_passes_the_gate(tiny_checkpoint, tiny_data, tmp_path):
+    from vadv2.exporter.export import main as export
+
+    assert (
+        export(
+            [str(tiny_checkpoint), "--out", str(tmp_path), "--data", str(tiny_data), "--parity-samples", "32"]
+        )
+        == 0
+    )
+    manifest = Manifest.load(tmp_path / "vadv2" / "1")
+    figures = manifest.parity.planner_int8
+    failures = figures.gate_failures()
+    assert ("planner_int8" in manifest.files) == (not failures) and not figures.forced
+    assert (tmp_path / "vadv2" / "1" / "planner.int8.onnx").exists() == (not failures)
+    assert (manifest.variant_problem("int8") is None) == (not failures)

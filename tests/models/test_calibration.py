@@ -5,9 +5,9 @@ import pytest
 import torch
 
 from tests.conftest import synthetic_batch
+from vadv2.evaluation.evaluate import main as evaluate
 from vadv2.models.calibration import fit_temperature, fold_temperature, nll
 from vadv2.models.checkpoint import load_checkpoint
-from vadv2.models.evaluate import main as evaluate
 
 
 def test_fit_recovers_the_temperature_the_labels_were_drawn_at():

@@ -3,11 +3,11 @@ import json
 import numpy as np
 import pytest
 
-from vadv2.models.closed_loop import control, scoring
-from vadv2.models.closed_loop.episode import POLICIES, SEED_BASE
-from vadv2.models.config import VADv2Config
+from vadv2.contract.config import VADv2Config
+from vadv2.evaluation.closed_loop import control, scoring
+from vadv2.evaluation.closed_loop.episode import POLICIES, SEED_BASE
+from vadv2.evaluation.evaluate import main as evaluate
 from vadv2.models.data.highway import to_ego
-from vadv2.models.evaluate import main as evaluate
 
 
 def _ego_on_empty_road(speed: float):
@@ -201,7 +201,7 @@ def test_sigterm_stops_a_closed_loop_run(tiny_model_dir, tmp_path, workers):
     import time
 
     proc = subprocess.Popen(
-        [sys.executable, "-m", "vadv2.models.evaluate", "closed-loop", "--model-dir", str(tiny_model_dir),
+        [sys.executable, "-m", "vadv2.evaluation.evaluate", "closed-loop", "--model-dir", str(tiny_model_dir),
          "--policies", "vadv2", "--episodes", "40", "--duration", "20", "--workers", workers,
          "--out", str(tmp_path / "cl.json")],
         stderr=subprocess.PIPE, text=True,

@@ -1,6 +1,6 @@
 import numpy as np
 
-from vadv2.models.conflict import MAP_AHEAD, collides, conflict_labels, off_road, perceived_conflicts
+from vadv2.contract.conflict import MAP_AHEAD, collides, conflict_labels, off_road, perceived_conflicts
 
 
 def straight(speed: float, lateral_end: float = 0.0, t: int = 6) -> np.ndarray:

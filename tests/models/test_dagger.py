@@ -2,9 +2,9 @@ import json
 
 import numpy as np
 
+from vadv2.evaluation.data import main as generate
 from vadv2.models.data.dataset import load_split
 from vadv2.models.data.generate import SPLIT_SEED_BASE
-from vadv2.models.data.generate import main as generate
 
 
 def test_a_dagger_round_adds_oracle_labelled_samples_from_visited_states(tiny_data, tiny_model_dir, tmp_path):

@@ -5,8 +5,8 @@ import sys
 
 import torch
 
+from vadv2.evaluation.evaluate import main as evaluate
 from vadv2.models.checkpoint import load_checkpoint
-from vadv2.models.evaluate import main as evaluate
 from vadv2.models.vocabulary import load_vocabulary
 
 

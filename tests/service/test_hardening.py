@@ -281,17 +281,23 @@ def test_sigterm_exits_0_after_draining(tiny_model_dir):
     assert srv.proc.returncode == 0
 
 
-@pytest.mark.parametrize("damage", ["no_scene_groups", "pickled_vocabulary", "corrupt_graph"])
+@pytest.mark.parametrize(
+    "damage", ["no_planner_spec", "old_schema", "bad_config", "pickled_vocabulary", "corrupt_graph"]
+)
 def test_bad_model_directory_is_one_line_and_exit_2(tiny_model_dir, tmp_path, damage):
     import shutil
 
-    from vadv2.service.engine import sha256_file
+    from vadv2.contract.manifest import sha256_file
 
     model = tmp_path / "model"
     shutil.copytree(tiny_model_dir, model)
     manifest = json.loads((model / "manifest.json").read_text())
-    if damage == "no_scene_groups":
-        del manifest["scene_groups"]
+    if damage == "no_planner_spec":
+        del manifest["planner"]
+    elif damage == "old_schema":
+        manifest["manifest_schema"] = 1
+    elif damage == "bad_config":
+        manifest["config"]["scene_groups"] = [{"name": "map", "size": 16}]  # no agent or image group
     elif damage == "pickled_vocabulary":
         np.save(model / "vocabulary.npy", np.array([{"a": 1}], dtype=object), allow_pickle=True)
         manifest["files"]["vocabulary"]["sha256"] = sha256_file(model / "vocabulary.npy")

@@ -16,3 +16,48 @@ def test_runtime_dependencies_exclude_torch():
     base = [r for r in md.requires("vadv2-serve") if "extra ==" not in r]
     assert base and not any(r.lower().startswith("torch") for r in base)
     assert any(r.startswith("torch==2.13.0") for r in md.requires("vadv2-serve") if 'extra == "train"' in r)
+
+
+def _with_int8_figures(model_dir, tmp_path, **figures):
+    """A copy of the export whose recorded int8 parity figures are replaced (the gate reads them)."""
+    import json
+    import shutil
+
+    model = tmp_path / "model"
+    shutil.copytree(model_dir, model)
+    manifest = json.loads((model / "manifest.json").read_text())
+    manifest["parity"]["planner_int8"].update(figures)
+    (model / "manifest.json").write_text(json.dumps(manifest))
+    return model
+
+
+def test_a_variant_below_its_parity_gate_is_refused_and_auto_serves_fp32(tiny_model_dir, tmp_path):
+    import pytest
+
+    from vadv2.service.engine import Engine, ModelDirError
+
+    model = _with_int8_figures(tiny_model_dir, tmp_path, near_tie_agreement=0.9, decision_flips=0.015)
+    with pytest.raises(ModelDirError) as err:
+        Engine(model, 1, "int8")
+    message = str(err.value)
+    assert "parity gate" in message and "near_tie_agreement 0.9 (needs >= 0.995)" in message
+    assert "decision_flips 0.015" in message and "\n" not in message
+    assert Engine(model, 1, "auto").planner_variant == "fp32"
+
+
+def test_a_variant_that_passed_its_gate_is_served_by_default(tiny_model_dir, tmp_path):
+    from vadv2.service.engine import Engine
+
+    model = _with_int8_figures(tiny_model_dir, tmp_path, near_tie_agreement=1.0, delta_top1_probability_p99=0.001,
+                               decision_flips=0.0)  # fmt: skip
+    import numpy as np
+
+    int8, fp32 = Engine(model, 1, "auto"), Engine(model, 1, "fp32")
+    assert int8.planner_variant == "int8"
+    spec = fp32.info.spec
+    feeds = fp32.scene_feeds(fp32.run_encoder(np.zeros((1, *spec.image_shape), np.uint8)))
+    feeds.update(navi=spec.navi(0)[None], ego_state=np.zeros((1, len(spec.ego_state_fields)), np.float32),
+                 candidates=np.zeros((1, 0, fp32.info.vocabulary.shape[1], 2), np.float32))  # fmt: skip
+    # A different graph answers: the quantised one's logits are close to fp32's but not equal.
+    a, b = int8.run_planner(feeds)["logits"], fp32.run_planner(feeds)["logits"]
+    assert not np.array_equal(a, b) and np.corrcoef(a.ravel(), b.ravel())[0, 1] > 0.9

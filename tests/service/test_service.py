@@ -111,7 +111,7 @@ def test_plan_from_images_array_and_png(live_server, info):
 def test_rule_filter_ranks_only_trajectories_clear_of_the_predicted_scene(live_server, info, tiny_model_dir):
     import onnxruntime as ort
 
-    from vadv2.models.conflict import MAP_AHEAD, perceived_conflicts
+    from vadv2.contract.conflict import MAP_AHEAD, perceived_conflicts
 
     frames = images_array(info, seed=8)
     body = {"images": to_base64(frames), "navi": 0, "ego_state": [20, 0, 0, 0, 0], "top_k": 8,

@@ -21,7 +21,8 @@ from pathlib import Path
 
 import torch
 
-from .config import VADv2Config
+from vadv2.contract.config import VADv2Config
+
 from .model import VADv2
 
 CHECKPOINT_SCHEMA = 1

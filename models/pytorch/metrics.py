@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .conflict import collides
+from vadv2.contract.conflict import collides
 
 HORIZONS_S = (1.0, 2.0, 3.0)
 

@@ -14,7 +14,8 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from .config import VADv2Config
+from vadv2.contract.config import VADv2Config
+
 from .decoder import CascadedPlanningDecoder
 from .ego_state import EgoStateEncoder
 from .navi import NaviEncoder

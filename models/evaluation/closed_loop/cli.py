@@ -12,7 +12,8 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 
-from ..config import VADv2Config
+from vadv2.contract.config import VADv2Config
+
 from .episode import POLICIES, SEED_BASE, LoopSettings, episode_job, run_episode
 from .report import GIF_VIEW, markdown, plot, write_gif
 from .scoring import recommend_threshold, summarize, targets
@@ -144,12 +145,13 @@ def _model_config(args) -> VADv2Config:
                 return VADv2Config.from_dict(client.model_info()["config"])
         except Exception as exc:  # the network boundary: refused, timed out, not a vadv2-serve
             raise ValueError(f"{args.url}: {exc}") from None
-    from vadv2.service.engine import load_manifest
+    from vadv2.contract.manifest import Manifest, ManifestError
     from vadv2.service.settings import default_model_dir
 
-    return VADv2Config.from_dict(
-        load_manifest(Path(args.model_dir or default_model_dir())).manifest["config"]
-    )
+    try:
+        return Manifest.load(Path(args.model_dir or default_model_dir()), verify=False).config
+    except ManifestError as exc:
+        raise ValueError(str(exc)) from None
 
 
 def _progress(i: int, n: int, e: dict, start: float) -> None:

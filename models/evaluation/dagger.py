@@ -17,9 +17,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from vadv2.contract.config import VADv2Config
+from vadv2.models.data.generate import SAMPLE_KEYS
+
 from .closed_loop.episode import LoopSettings, run_episode
-from .config import VADv2Config
-from .data.generate import SAMPLE_KEYS
 
 
 def collect_episode(
@@ -27,7 +28,7 @@ def collect_episode(
 ) -> dict | None:
     """One episode driven by `driver` -> sample arrays in vadv2-data's shard layout (plus the
     episode's frames), or None when no state could be labelled."""
-    from .data import highway as hw
+    from vadv2.models.data import highway as hw
 
     samples: dict[str, list] = {k: [] for k in SAMPLE_KEYS}
     episode_frames: list[np.ndarray] = []
@@ -58,3 +59,12 @@ def collect_episode(
     out = {k: np.stack(v) for k, v in samples.items()}
     out["frames"] = np.stack(episode_frames)  # (steps, H, W) uint8
     return out
+
+
+def collect_for_data(
+    driver: str, planner_dir: str | None, scene: str, seed: int, config: VADv2Config, duration: float
+) -> dict | None:
+    """`collect_episode` in the shape `vadv2-data`'s workers call (one planner thread each)."""
+    return collect_episode(
+        driver, scene, seed, LoopSettings(duration, {}, f"dir:{planner_dir}", None, 1), config
+    )

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .config import VADv2Config
+from vadv2.contract.config import VADv2Config
 
 
 class NaviEncoder(nn.Module):

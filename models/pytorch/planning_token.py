@@ -7,7 +7,7 @@ import math
 import torch
 from torch import nn
 
-from .config import VADv2Config
+from vadv2.contract.config import VADv2Config
 
 
 def sinusoidal_encoding(

@@ -13,7 +13,8 @@ import math
 import torch
 from torch import nn
 
-from .config import VADv2Config
+from vadv2.contract.config import VADv2Config
+
 from .scene_tokens import SceneTokens
 
 

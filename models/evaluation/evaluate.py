@@ -20,15 +20,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .checkpoint import CheckpointError, load_checkpoint
+from vadv2.contract.config import VADv2Config
+from vadv2.contract.features import FeatureSpec
+from vadv2.models.checkpoint import CheckpointError, load_checkpoint
+from vadv2.models.data.dataset import DemoSplit, load_split
+from vadv2.models.metrics import calibration, collision_at, l2_at
+from vadv2.models.model import VADv2
+from vadv2.models.vocabulary import best_match
+
 from .closed_loop import cli as closed_loop
 from .closed_loop.episode import POLICIES, SEED_BASE
-from .config import VADv2Config
-from .data.dataset import DemoSplit, load_split
-from .features import FeatureSpec
-from .metrics import calibration, collision_at, l2_at
-from .model import VADv2
-from .vocabulary import best_match
 
 log = logging.getLogger("vadv2.eval")
 
@@ -83,8 +84,8 @@ def all_logits(model: VADv2, split: DemoSplit, batch_size: int = 64) -> torch.Te
 def calibrate(args) -> int:
     """Fit the temperature on val, report top-1 ECE on test before and after, write the calibrated
     checkpoint (temperature folded in) and a reliability diagram."""
-    from .calibration import fit_temperature, fold_temperature, nll
-    from .checkpoint import save_checkpoint
+    from vadv2.models.calibration import fit_temperature, fold_temperature, nll
+    from vadv2.models.checkpoint import save_checkpoint
 
     try:
         model, provenance = load_checkpoint(args.checkpoint)
@@ -291,7 +292,7 @@ def main(argv: list[str] | None = None) -> int:
         "--report", default="runs/calibration.json", help="JSON report (default runs/calibration.json)"
     )
     cal.add_argument("--picture", help="reliability diagram PNG, before and after")
-    from .data.highway import SCENES
+    from vadv2.models.data.highway import SCENES
 
     cl = sub.add_parser(
         "closed-loop", help="drive highway-env with the planner in the loop (see models/closed_loop/)"

@@ -15,17 +15,22 @@ import logging
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import numpy as np
 
-from ..config import VADv2Config
+from vadv2.contract.config import VADv2Config
 
 log = logging.getLogger(__name__)
 
 SPLIT_SEED_BASE = {"train": 0, "val": 1_000_000, "test": 2_000_000}
 SPLIT_SPAN = 1_000_000  # seeds per split
 SHARD_EPISODES = 10
+# One episode -> its sample arrays (None: nothing usable). Module-level functions (or partials of
+# them), so worker processes can unpickle them.
+Collect = Callable[[str, int, "VADv2Config", float], "dict | None"]
+Driver = Callable[[argparse.Namespace], "tuple[Collect, str | None]"]
 
 
 def split_seeds(split: str, episodes: int, offset: int = 0) -> list[int]:
@@ -107,17 +112,11 @@ def write_shard(path: Path, episodes: list[tuple[str, int, dict]]) -> int:
     return sum(len(ep["frame_index"]) for _, _, ep in episodes)
 
 
-def _shard_job(path: str, jobs: list[tuple[str, int]], config_dict: dict, duration: float, driver: str, planner_dir: str | None) -> dict:
+def _shard_job(path: str, jobs: list[tuple[str, int]], config_dict: dict, duration: float, collect: Collect) -> dict:
     config = VADv2Config.from_dict(config_dict)
     kept, crashed = [], []
     for scene, seed in jobs:
-        if driver == "expert":
-            ep = run_episode(scene, seed, config, duration)
-        else:
-            from ..closed_loop.episode import LoopSettings
-            from ..dagger import collect_episode
-
-            ep = collect_episode(driver, scene, seed, LoopSettings(duration, {}, f"dir:{planner_dir}", None, 1), config)
+        ep = collect(scene, seed, config, duration)
         if ep is None:
             crashed.append([scene, seed])
         else:
@@ -128,7 +127,15 @@ def _shard_job(path: str, jobs: list[tuple[str, int]], config_dict: dict, durati
     return {"path": Path(path).name if kept else None, "samples": samples, "episodes": len(kept), "dropped": crashed}
 
 
-def main(argv: list[str] | None = None) -> int:
+def expert_driver(args: argparse.Namespace) -> tuple[Collect, str | None]:
+    return run_episode, None
+
+
+def main(argv: list[str] | None = None, drivers: Mapping[str, Driver] | None = None) -> int:
+    """`drivers` maps --driver choices to what collects one episode (and the planner folder it
+    drives with, recorded in the manifest). This package knows the expert; the recovery drivers
+    need a planner in the loop and are added by `vadv2.evaluation.data`, which sits above."""
+    drivers = drivers or {"expert": expert_driver}
     parser = argparse.ArgumentParser(
         prog="vadv2-data",
         description="Generate expert driving demonstrations from highway-env into sharded .npz files plus a manifest.",
@@ -142,7 +149,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=2, help="worker processes (default 2: both cores)")
     parser.add_argument("--tiny", action="store_true", help="use the tiny test model's sensor size")
     parser.add_argument(
-        "--driver", default="expert", choices=("expert", "vadv2", "dart"),
+        "--driver", default="expert", choices=tuple(drivers),
         help="who drives: the expert (demonstrations, labelled by what it then drove), or recovery data labelled "
         "by the oracle from every visited state: vadv2 (DAgger: the learned planner of --planner-dir drives) or "
         "dart (the oracle with perturbations) (default expert)",
@@ -154,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
     )  # fmt: skip
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
-    from ..config import tiny_config
+    from vadv2.contract.config import tiny_config
     from .highway import SCENES
 
     scenes = args.scenes.split(",")
@@ -163,11 +170,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"vadv2-data: error: unknown scenes {unknown}; choose from {sorted(SCENES)}", file=sys.stderr)  # noqa: T201
         return 2
     config = tiny_config() if args.tiny else VADv2Config()
-    planner_dir = None
-    if args.driver == "vadv2":
-        from vadv2.service.settings import default_model_dir
-
-        planner_dir = str(args.planner_dir or default_model_dir())
+    collect, planner_dir = drivers[args.driver](args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     counts = {"train": args.train_episodes, "val": args.val_episodes, "test": args.test_episodes}
@@ -183,7 +186,7 @@ def main(argv: list[str] | None = None) -> int:
     log.info("%d shards (%d already done), %d workers", len(jobs), len(jobs) - len(todo), args.workers)
     start = time.time()
     with ProcessPoolExecutor(args.workers) as pool:
-        futures = {pool.submit(_shard_job, path, eps, config.to_dict(), args.duration, args.driver, planner_dir): (split, path) for split, path, eps in todo}
+        futures = {pool.submit(_shard_job, path, eps, config.to_dict(), args.duration, collect): (split, path) for split, path, eps in todo}
         for done, fut in enumerate(as_completed(futures), 1):
             split, path = futures[fut]
             result = fut.result()

@@ -10,7 +10,8 @@ import torch
 import torch.nn.functional as F
 from scipy.optimize import linear_sum_assignment
 
-from .config import VADv2Config
+from vadv2.contract.config import VADv2Config
+
 from .model import PlannerOutput
 
 

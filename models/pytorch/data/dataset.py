@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..conflict import MAP_AHEAD, conflict_labels
-from ..features import FeatureSpec
+from vadv2.contract.conflict import MAP_AHEAD, conflict_labels
+from vadv2.contract.features import FeatureSpec
 from ..vocabulary import best_match
 from .generate import SAMPLE_KEYS
 

@@ -8,7 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import VADv2Config
+from vadv2.contract.config import VADv2Config
+
 from .control import Perturber, loop_ego_class, plan_to_world
 from .planners import CheckpointPlanner, ModelDirPlanner, Proposal, ServicePlanner
 from .report import snapshot_frame
@@ -88,7 +89,7 @@ def run_episode(
     With `labeller`, it is called at every planning step before the car moves, as
     labeller(env, frames, oracle) with the frames so far and the oracle's `expert_plan` from the
     current state (the DAgger collector records visited states this way)."""
-    from ..data import highway as hw
+    from vadv2.models.data import highway as hw
 
     env = hw.make_env(
         scene, config, settings.duration, settings.env_config, "rgb_array" if recorder is not None else None
@@ -153,7 +154,7 @@ def run_episode(
 def _crash_partner(env, ego) -> list[float] | None:
     """Ego-frame position of the nearest other crashed vehicle: in front means we ran into it
     (speed control), beside means a lane change cut it off, behind means it ran into us."""
-    from ..data.highway import to_ego
+    from vadv2.models.data.highway import to_ego
 
     others = [v for v in env.unwrapped.road.vehicles if v is not ego and v.crashed]
     if not others:

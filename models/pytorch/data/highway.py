@@ -28,8 +28,8 @@ from highway_env.road.lane import LineType  # noqa: E402
 from highway_env.vehicle.behavior import IDMVehicle  # noqa: E402
 from highway_env.vehicle.kinematics import Vehicle  # noqa: E402
 
-from ..config import VADv2Config  # noqa: E402
-from ..conflict import MAP_AHEAD  # noqa: E402
+from vadv2.contract.config import VADv2Config  # noqa: E402
+from vadv2.contract.conflict import MAP_AHEAD  # noqa: E402
 
 EGO_COLOR = (50, 200, 0)  # drawn the same in demonstrations and closed loop, whoever drives
 SIM_FREQUENCY = 10  # Hz; a multiple of the 2 Hz policy rate, else highway-env drifts in time

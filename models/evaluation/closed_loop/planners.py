@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from vadv2_client import Plan
 
 TOP_K = 5
 
@@ -22,15 +23,11 @@ class Proposal:
     latency_ms: float
 
 
-def proposal_from_body(body: dict, latency_ms: float) -> Proposal:
-    """A /plan response body (JSON form) -> Proposal; the service and the in-process path share it."""
-    ranked = body["trajectories"]
+def proposal_from_plan(plan: Plan, latency_ms: float) -> Proposal:
+    """The SDK's `Plan` (the one parser of a /plan answer) -> Proposal; the service and the
+    in-process path share it."""
     return Proposal(
-        trajectories=np.array([[[w["x"], w["y"]] for w in t["waypoints"]] for t in ranked], np.float32),
-        probabilities=np.array([t["probability"] for t in ranked], np.float32),
-        confidence=float(body["confidence"]["top1"]),
-        fallback=body["decision"]["planner"] == "fallback",
-        latency_ms=latency_ms,
+        plan.trajectories, plan.probabilities, plan.confidence.top1, not plan.use_learned, latency_ms
     )
 
 
@@ -46,7 +43,7 @@ class ServicePlanner:
         start = time.perf_counter()
         plan = self.client.plan_images(images, [float(v) for v in ego_state], navi, top_k=TOP_K,
                                        confidence_threshold=threshold, rule_filter=rule_filter)  # fmt: skip
-        return proposal_from_body(plan.raw, (time.perf_counter() - start) * 1000.0)
+        return proposal_from_plan(plan, (time.perf_counter() - start) * 1000.0)
 
 
 class ModelDirPlanner:
@@ -69,8 +66,8 @@ class ModelDirPlanner:
                           confidence_threshold=threshold, rule_filter=rule_filter)  # fmt: skip
         job = decode(req, {"images": images}, self.engine.info, self.settings, time.monotonic())
         row = run_batch(self.engine, [job])[0]
-        body = encode(job, row, self.engine.info, time.monotonic()).model_dump()
-        return proposal_from_body(body, (time.perf_counter() - start) * 1000.0)
+        plan = Plan.from_response(encode(job, row, self.engine.info, time.monotonic()).model_dump())
+        return proposal_from_plan(plan, (time.perf_counter() - start) * 1000.0)
 
 
 class CheckpointPlanner:
@@ -79,8 +76,8 @@ class CheckpointPlanner:
     def __init__(self, checkpoint: Path, threads: int):
         import torch
 
-        from ..checkpoint import load_checkpoint
-        from ..features import FeatureSpec
+        from vadv2.contract.features import FeatureSpec
+        from vadv2.models.checkpoint import load_checkpoint
 
         torch.set_num_threads(max(threads, 1))
         self.model = load_checkpoint(checkpoint)[0].float().eval()

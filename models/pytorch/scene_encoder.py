@@ -13,7 +13,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .config import VADv2Config
+from vadv2.contract.config import VADv2Config
+
 from .decoder import CrossAttention, DecoderStage
 from .scene_tokens import SceneTokens
 

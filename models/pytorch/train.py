@@ -26,10 +26,11 @@ import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
+from vadv2.contract.config import VADv2Config, tiny_config
+from vadv2.contract.features import FeatureSpec
+
 from .checkpoint import load_checkpoint, save_checkpoint
-from .config import VADv2Config, tiny_config
 from .data.dataset import BatchMaker, DemoSplit, compute_targets, data_folders, load_split
-from .features import FeatureSpec
 from .losses import sample_vocab_subset, vadv2_loss
 from .metrics import collision_at, l2_at
 from .model import VADv2

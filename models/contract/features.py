@@ -16,13 +16,17 @@ from dataclasses import dataclass
 import numpy as np
 
 
-class FeatureError(ValueError):
-    """Bad model input; `field` names the offending input."""
+class InputError(ValueError):
+    """Bad model input: the one field error every decoder raises, from the feature spec to the
+    service's parsers. `field` names the input (None: the whole body); `status` and `type_` are the
+    error envelope's (422 validation_error unless a limit says 413 and the like)."""
 
-    def __init__(self, field: str, message: str):
-        super().__init__(f"{field}: {message}")
-        self.field = field
-        self.message = message
+    def __init__(self, field: str | None, message: str, status: int = 422, type_: str = "validation_error"):
+        super().__init__(f"{field}: {message}" if field else message)
+        self.field, self.message, self.status, self.type = field, message, status, type_
+
+    def __reduce__(self):  # picklable with all its arguments: decoding runs in worker processes
+        return type(self), (self.field, self.message, self.status, self.type)
 
 
 @dataclass(frozen=True)
@@ -49,9 +53,9 @@ class FeatureSpec:
     def images(self, images: np.ndarray, field: str = "images") -> np.ndarray:
         arr = np.asarray(images)
         if arr.dtype != np.uint8:
-            raise FeatureError(field, f"expected dtype uint8, got {arr.dtype}")
+            raise InputError(field, f"expected dtype uint8, got {arr.dtype}")
         if arr.shape != self.image_shape:
-            raise FeatureError(
+            raise InputError(
                 field,
                 f"expected shape {list(self.image_shape)} (history, height, width), got {list(arr.shape)}",
             )
@@ -61,18 +65,18 @@ class FeatureSpec:
         """A class name or index -> (C,) float32 one-hot."""
         if isinstance(navi, str):
             if navi not in self.navi_classes:
-                raise FeatureError(
+                raise InputError(
                     field, f"unknown navigation command {navi!r}; expected one of {list(self.navi_classes)}"
                 )
             index = self.navi_classes.index(navi)
         elif isinstance(navi, (int, np.integer)) and not isinstance(navi, bool):
             if not 0 <= int(navi) < len(self.navi_classes):
-                raise FeatureError(
+                raise InputError(
                     field, f"navigation index {navi} out of range 0..{len(self.navi_classes) - 1}"
                 )
             index = int(navi)
         else:
-            raise FeatureError(field, f"expected a class name or index, got {type(navi).__name__}")
+            raise InputError(field, f"expected a class name or index, got {type(navi).__name__}")
         one_hot = np.zeros(len(self.navi_classes), np.float32)
         one_hot[index] = 1.0
         return one_hot
@@ -85,7 +89,7 @@ class FeatureSpec:
             missing = [f for f in self.ego_state_fields if f not in ego]
             extra = [k for k in ego if k not in self.ego_state_fields]
             if missing or extra:
-                raise FeatureError(
+                raise InputError(
                     field,
                     f"expected fields {list(self.ego_state_fields)}; missing {missing}, unknown {extra}",
                 )
@@ -95,14 +99,14 @@ class FeatureSpec:
         try:
             vec = np.asarray(values, dtype=np.float32)
         except (TypeError, ValueError):
-            raise FeatureError(field, "expected numbers") from None
+            raise InputError(field, "expected numbers") from None
         if vec.shape != (len(self.ego_state_fields),):
-            raise FeatureError(
+            raise InputError(
                 field,
                 f"expected {len(self.ego_state_fields)} values {list(self.ego_state_fields)}, got shape {list(vec.shape)}",
             )
         if not np.isfinite(vec).all():
-            raise FeatureError(field, "contains NaN or Inf")
+            raise InputError(field, "contains NaN or Inf")
         return vec
 
     def build_batch(
@@ -112,7 +116,7 @@ class FeatureSpec:
         ego_state (B, E) -> the model's batched inputs."""
         images = np.asarray(images)
         if images.dtype != np.uint8 or images.shape[1:] != self.image_shape:
-            raise FeatureError(
+            raise InputError(
                 "images",
                 f"expected uint8 (B, {', '.join(map(str, self.image_shape))}), got {images.dtype} {list(images.shape)}",
             )
@@ -123,10 +127,10 @@ class FeatureSpec:
             or navi.min() < 0
             or navi.max() >= len(self.navi_classes)
         ):
-            raise FeatureError("navi", f"expected (B,) class indices in 0..{len(self.navi_classes) - 1}")
+            raise InputError("navi", f"expected (B,) class indices in 0..{len(self.navi_classes) - 1}")
         ego = np.asarray(ego_state, dtype=np.float32)
         if ego.shape != (len(images), len(self.ego_state_fields)) or not np.isfinite(ego).all():
-            raise FeatureError(
+            raise InputError(
                 "ego_state",
                 f"expected finite (B, {len(self.ego_state_fields)}) values {list(self.ego_state_fields)}",
             )

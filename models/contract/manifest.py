@@ -1,0 +1,234 @@
+"""The model directory's contract: `manifest.json`, written by `vadv2-export`, read by the service,
+the benchmarks and evaluation. Every reader goes through `Manifest`; no one reads its keys.
+
+Each fact is stored once: navigation classes, ego-state fields, scene groups, dt and sizes live in
+`config` (the model's own `VADv2Config`); the graphs' tensor specs in `planner` / `encoder`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import (
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    InstanceOf,
+    PlainSerializer,
+    ValidationError,
+)
+
+from .config import VADv2Config
+
+# 2: each fact once (schema 1 also kept navi classes, ego fields and scene groups at the top level).
+MANIFEST_SCHEMA = 2
+
+# The element types a graph's tensors may have, with their numpy (little-endian) codes.
+DTYPES = {"float32": "<f4", "bool": "|b1", "uint8": "|u1"}
+
+
+class ManifestError(ValueError):
+    """A model directory that is not a readable vadv2 export; the message names the file."""
+
+
+def sha256_file(path: Path) -> str:
+    """The checksum the manifest records for every file (the exporter writes it, readers check it)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class TensorSpec(_Strict):
+    """One graph input or output. A string dimension is dynamic (B: batch, M_<group>: tokens)."""
+
+    name: str
+    shape: list[int | str]
+    dtype: Literal["float32", "bool", "uint8"]
+    units: str | None = None
+    default_size: int | None = None  # scene-token inputs: the encoder's token count
+
+
+class GraphSpec(_Strict):
+    inputs: list[TensorSpec]
+    outputs: list[TensorSpec]
+
+
+class FileEntry(_Strict):
+    path: str
+    sha256: str
+    bytes: int
+
+
+class SourceCheckpoint(_Strict):
+    path: str
+    sha256: str
+    provenance: dict[
+        str, Any
+    ]  # training provenance (data, seed, metrics, calibration), as written by training
+
+
+def _config(value: Any) -> VADv2Config:
+    return value if isinstance(value, VADv2Config) else VADv2Config.from_dict(value)
+
+
+ModelConfig = Annotated[
+    InstanceOf[VADv2Config],
+    BeforeValidator(_config),
+    PlainSerializer(lambda c: c.to_dict(), return_type=dict),
+]
+# The files of an export: the three every export has, and the variants (planner_int8, *_optimized).
+FileKey = Literal[
+    "planner", "encoder", "vocabulary", "planner_int8", "planner_optimized", "encoder_optimized",
+    "planner_int8_optimized",
+]  # fmt: skip
+
+
+# A faster planner graph may be served only where it chooses like fp32 (issue targets, on
+# validation scenes): the trajectory it ranks first keeps >= 0.95x fp32's top-1 probability in
+# >= 99.5 % of scenes (a swap inside a near-tie is allowed), |delta top-1 probability| p99 <= 0.01,
+# and at most 0.5 % of learned/fallback decisions flip at the switching threshold.
+DEFAULT_CONFIDENCE_THRESHOLD = 0.15  # chosen on closed-loop validation seeds (README)
+NEAR_TIE = 0.95
+GATE = {
+    "near_tie_agreement": (">=", 0.995),
+    "delta_top1_probability_p99": ("<=", 0.01),
+    "decision_flips": ("<=", 0.005),
+}
+
+
+class PlannerParity(_Strict):
+    """A planner graph against PyTorch on the same scene tokens."""
+
+    samples: int
+    max_abs_logit_diff: float
+    candidate_max_abs_logit_diff: float
+    top1_agreement: float
+    near_tie_agreement: float = Field(
+        description=f"its top-1 has fp32 probability >= {NEAR_TIE} x fp32's top-1"
+    )
+    top10_overlap_mean: float
+    top10_overlap_min: int
+    delta_top1_probability_p50: float
+    delta_top1_probability_p99: float
+    decision_flips: float = Field(description="fraction of learned/fallback decisions flipped at `threshold`")
+    threshold: float
+    forced: bool = False  # written with --force although it fails the gate
+
+    def gate_failures(self) -> list[str]:
+        """The gate's checks this graph fails, each as 'name value (needs op bound)'."""
+        out = []
+        for name, (op, bound) in GATE.items():
+            value = getattr(self, name)
+            if not (value >= bound if op == ">=" else value <= bound):
+                out.append(f"{name} {value:.4g} (needs {op} {bound})")
+        return out
+
+
+class EncoderParity(_Strict):
+    samples: int
+    max_abs_diff: dict[str, float]
+
+
+class Parity(_Strict):
+    source: str  # "validation samples" or "seeded random scenes"
+    encoder: EncoderParity
+    planner_fp32: PlannerParity
+    # Variants measured at export; a variant that failed the gate (and was not forced) is recorded
+    # here but has no file.
+    planner_int8: PlannerParity | None = None
+
+
+class Manifest(_Strict):
+    manifest_schema: Literal[2] = MANIFEST_SCHEMA
+    name: str
+    version: str
+    created: str
+    checksum: str = Field(
+        description="sha256 over the files' checksums: what the service reports with every plan"
+    )
+    source_checkpoint: SourceCheckpoint
+    config: ModelConfig
+    frame: str = "ego frame: x forward, y left, metres"
+    planner: GraphSpec
+    encoder: GraphSpec
+    files: dict[FileKey, FileEntry]
+    opset: int
+    versions: dict[str, str]
+    parity: Parity
+
+    def variant_problem(self, variant: str) -> str | None:
+        """Why the planner `variant` may not be served from this export (None: it may)."""
+        if variant == "fp32":
+            return None
+        figures = getattr(self.parity, f"planner_{variant}", None)
+        if f"planner_{variant}" not in self.files or figures is None:
+            return f"no {variant} planner in this export"
+        failures = figures.gate_failures()
+        if failures:
+            return f"the {variant} planner fails the parity gate ({'; '.join(failures)}, on {figures.samples} {self.parity.source})"
+        return None
+
+    @staticmethod
+    def combined_checksum(files: dict[str, FileEntry]) -> str:
+        return hashlib.sha256("".join(f.sha256 for f in files.values()).encode()).hexdigest()
+
+    def path_of(self, key: str, optimized: bool = True) -> str:
+        """A file's path; the offline-optimised graph when there is one (start-up then skips it)."""
+        if optimized and f"{key}_optimized" in self.files:
+            return self.files[f"{key}_optimized"].path
+        if key not in self.files:
+            raise ManifestError(f"this export has no {key} file")
+        return self.files[key].path
+
+    def write(self, model_dir: Path) -> Path:
+        path = Path(model_dir) / "manifest.json"
+        path.write_text(json.dumps(self.model_dump(mode="json"), indent=2) + "\n")
+        return path
+
+    @classmethod
+    def load(cls, model_dir: Path, verify: bool = True) -> Manifest:
+        """Reads model_dir/manifest.json and (with verify) checks every file against its checksum.
+        Every problem is one ManifestError line naming the file."""
+        path = Path(model_dir) / "manifest.json"
+        try:
+            raw = json.loads(path.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+            raise ManifestError(f"{path}: cannot read manifest ({exc})") from None
+        if not isinstance(raw, dict):
+            raise ManifestError(f"{path}: not a vadv2-export manifest (not a JSON object)")
+        schema = raw.get("manifest_schema")
+        if schema != MANIFEST_SCHEMA:
+            raise ManifestError(
+                f"{path}: manifest schema {schema!r}, this code reads schema {MANIFEST_SCHEMA} "
+                "(re-export the checkpoint with this version's vadv2-export)"
+            )
+        try:
+            manifest = cls.model_validate(raw)
+        except ValidationError as exc:
+            first = exc.errors()[0]
+            where = ".".join(str(p) for p in first["loc"]) or "manifest"
+            raise ManifestError(
+                f"{path}: malformed vadv2-export manifest at {where}: {first['msg']}"
+            ) from None
+        except (TypeError, ValueError, KeyError) as exc:  # VADv2Config's own checks
+            raise ManifestError(f"{path}: malformed vadv2-export manifest ({exc})") from None
+        if verify:
+            for key, entry in manifest.files.items():
+                file = Path(model_dir) / entry.path
+                if not file.is_file():
+                    raise ManifestError(f"{model_dir}: {key} file {entry.path} is missing")
+                if sha256_file(file) != entry.sha256:
+                    raise ManifestError(
+                        f"{model_dir}: {entry.path} does not match its manifest checksum (corrupt or replaced)"
+                    )
+        return manifest

@@ -1,0 +1,39 @@
+"""`vadv2-data`: the demonstrations of `vadv2.models.data.generate`, plus the recovery drivers
+that need a planner in the closed loop (so the command sits here, above the model package):
+
+    expert  IDM + MOBIL drives; each sample is labelled by what it then drove (demonstrations)
+    vadv2   the learned planner of --planner-dir drives (DAgger); the oracle labels each state
+    dart    the oracle drives with perturbations (DART); the oracle labels each state
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+
+from vadv2.models.data import generate
+
+from .dagger import collect_for_data
+
+
+def _recovery(driver: str):
+    def make(args: argparse.Namespace) -> tuple[generate.Collect, str | None]:
+        planner_dir = None
+        if driver == "vadv2":
+            from vadv2.service.settings import default_model_dir
+
+            planner_dir = str(args.planner_dir or default_model_dir())
+        return functools.partial(collect_for_data, driver, planner_dir), planner_dir
+
+    return make
+
+
+DRIVERS = {"expert": generate.expert_driver, "vadv2": _recovery("vadv2"), "dart": _recovery("dart")}
+
+
+def main(argv: list[str] | None = None) -> int:
+    return generate.main(argv, DRIVERS)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
