@@ -171,11 +171,13 @@ class Manifest(_Strict):
         if variant == "fp32":
             return None
         figures = getattr(self.parity, f"planner_{variant}", None)
-        if f"planner_{variant}" not in self.files or figures is None:
+        if figures is None:
             return f"no {variant} planner in this export"
         failures = figures.gate_failures()
         if failures:
             return f"the {variant} planner fails the parity gate ({'; '.join(failures)}, on {figures.samples} {self.parity.source})"
+        if f"planner_{variant}" not in self.files:
+            return f"no {variant} planner file in this export"
         return None
 
     @staticmethod
