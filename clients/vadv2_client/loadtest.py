@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import importlib.util
 import json
 import re
 import sys
@@ -225,9 +226,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--data", help="vadv2-data folder: image payloads from its recorded frames")
     p.add_argument("--timeout", type=float, default=10.0, help="per-request client timeout, seconds")
     p.add_argument("--out", help="write the JSON report here")
-    p.add_argument("--plot", help="write a latency-vs-load PNG here (needs matplotlib)")
+    p.add_argument("--plot", help="write a latency-vs-load PNG here (needs the plot extra: matplotlib)")
     p.add_argument("--allow-remote", action="store_true", help="allow a non-loopback target")
     args = p.parse_args(argv)
+    # Checked now, not when the plot is drawn: that is after the whole sweep has run.
+    if args.plot and importlib.util.find_spec("matplotlib") is None:
+        print(
+            'vadv2-loadtest: error: --plot needs matplotlib: pip install -e "clients[plot]"', file=sys.stderr
+        )
+        return 2
     host = urlparse(args.url).hostname or ""
     if not args.allow_remote and host not in ("127.0.0.1", "localhost", "::1"):
         print(

@@ -1,5 +1,7 @@
 import json
+import sys
 
+import httpx
 from vadv2_client.loadtest import main as loadtest
 
 
@@ -23,3 +25,17 @@ def test_open_and_closed_loop_reports(live_server, tiny_data, tmp_path):
 
 def test_refuses_remote_targets():
     assert loadtest(["--url", "http://10.1.2.3:8000", "--duration", "1"]) == 2
+
+
+def test_plot_without_matplotlib_fails_before_the_sweep(monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # find_spec answers None: not installed
+
+    def no_requests(*args, **kwargs):
+        raise AssertionError("the load test started without matplotlib")
+
+    monkeypatch.setattr(httpx, "get", no_requests)
+    assert loadtest(["--duration", "1", "--plot", "sweep.png"]) == 2
+    assert (
+        capsys.readouterr().err
+        == 'vadv2-loadtest: error: --plot needs matplotlib: pip install -e "clients[plot]"\n'
+    )
