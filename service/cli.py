@@ -80,13 +80,15 @@ def main(argv: list[str] | None = None) -> int:
         prog="vadv2-serve",
         description="Serve VADv2 behind POST /plan. Every option also reads from VADV2_<NAME> (e.g. VADV2_PORT).",
     )
-    fields = Settings.model_fields
-    for name, info in fields.items():
+    for name, info in Settings.model_fields.items():
+        # default=None: a flag that is not given leaves the setting to VADV2_<NAME> or its default,
+        # so the help states the setting's default itself.
+        default = info.get_default(call_default_factory=True)
         parser.add_argument(
             f"--{name.replace('_', '-')}",
             dest=name,
             default=None,
-            help=f"{info.description} (env VADV2_{name.upper()})",
+            help=f"{info.description} (default {default}; env VADV2_{name.upper()})",
         )
     args = parser.parse_args(argv)
     try:
