@@ -6,8 +6,14 @@ import json
 import logging
 import time
 
-# LogRecord attributes that are not user `extra` fields.
-_STANDARD = set(logging.LogRecord("", 0, "", 0, "", None, None).__dict__) | {"message", "asctime"}
+# Record attributes that are not user `extra` fields: LogRecord's own, and the "color_message" that
+# uvicorn adds to its start and stop lines (the message again with ANSI colour codes, for its own
+# coloured formatter).
+_STANDARD = set(logging.LogRecord("", 0, "", 0, "", None, None).__dict__) | {
+    "message",
+    "asctime",
+    "color_message",
+}
 
 
 class JsonFormatter(logging.Formatter):

@@ -388,7 +388,11 @@ def test_logs_are_json_lines_with_request_ids(tiny_model_dir):
         assert post(server, scene_request(info, request_id="trace-me")).status_code == 200
     finally:
         out = server.stop()
-    lines = [json.loads(line) for line in out.splitlines() if line.startswith("{")]
+    # uvicorn's own lines too: JSON, and no field carries the ANSI colour codes (JSON escapes them
+    # as \u001b, so they are looked for in the decoded values).
+    lines = [json.loads(line) for line in out.splitlines()]
+    assert any(e["logger"] == "uvicorn.error" for e in lines)
+    assert "\x1b" not in out and not any("\x1b" in str(v) for e in lines for v in e.values())
     plans = [e for e in lines if e.get("msg") == "plan"]
     assert plans and plans[0]["request_id"] == "trace-me" and plans[0]["decision"] in ("learned", "fallback")
     assert all({"ts", "level", "logger", "msg"} <= set(e) for e in lines)
