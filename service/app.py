@@ -24,6 +24,7 @@ from starlette.requests import ClientDisconnect
 
 from .batcher import Batcher, DeadlineExceeded, Overloaded, Pending
 from .decoding import SAFETENSORS, Decoder, decode_plan_body, read_body, unless_disconnected
+from .docs import add_docs
 from .engine import Engine
 from .errors import ServiceError, error_response
 from .metrics import Metrics
@@ -224,9 +225,11 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
         await asyncio.to_thread(state.batcher.drain, 30.0)
         await asyncio.to_thread(state.decoder.close)
 
-    app = FastAPI(title="vadv2-serve", version="0.1.0", lifespan=lifespan, responses=ERRORS,
+    # docs_url=None: add_docs serves /docs from local files (FastAPI's loads from a CDN).
+    app = FastAPI(title="vadv2-serve", version="0.1.0", lifespan=lifespan, responses=ERRORS, docs_url=None,
                   description="VADv2 probabilistic planning over onnxruntime. Frames: ego, x forward, y left, metres, seconds.")  # fmt: skip
     app.state.vadv2 = state
+    add_docs(app)
 
     app.add_middleware(Instrument, state=state)
 

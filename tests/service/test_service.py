@@ -278,6 +278,20 @@ def test_openapi_documents_plan_and_errors(live_server):
     assert row["minItems"] == row["maxItems"] == info["scene_groups"][0]["d_model"]
 
 
+def test_docs_load_swagger_ui_from_the_service_itself(live_server):
+    """/docs works offline: its script and stylesheet are served by the service, not a CDN."""
+    page = httpx.get(live_server.url + "/docs")
+    assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
+    assets = re.findall(r'<script src="([^"]+)"|<link[^>]*href="([^"]+)"', page.text)
+    urls = {u for pair in assets for u in pair if u}
+    assert "://" not in page.text and len(urls) == 3, urls  # the script, the stylesheet, the icon
+    kinds = {httpx.get(live_server.url + u).headers["content-type"].split(";")[0] for u in urls}
+    assert kinds == {"text/javascript", "text/css", "image/png"}
+    bundle = httpx.get(live_server.url + next(u for u in urls if u.endswith(".js")))
+    assert bundle.status_code == 200 and "SwaggerUIBundle" in bundle.text
+    assert "isOAS31" in bundle.text  # Swagger UI 5: renders the OpenAPI 3.1 document FastAPI writes
+
+
 def test_overload_gets_429_with_retry_after_and_deadlines_504(tiny_model_dir):
     server = LiveServer(tiny_model_dir, max_queue_size=1, max_batch_size=1, max_queue_delay_ms=0)
     try:
