@@ -1,6 +1,8 @@
 import subprocess
 import sys
 
+import pytest
+
 
 def test_service_imports_without_torch():
     code = "import sys, vadv2.service.app, vadv2.service.cli; print('torch' in sys.modules)"
@@ -61,3 +63,17 @@ def test_a_variant_that_passed_its_gate_is_served_by_default(tiny_model_dir, tmp
     # A different graph answers: the quantised one's logits are close to fp32's but not equal.
     a, b = int8.run_planner(feeds)["logits"], fp32.run_planner(feeds)["logits"]
     assert not np.array_equal(a, b) and np.corrcoef(a.ravel(), b.ravel())[0, 1] > 0.9
+
+
+def test_serve_help_shows_the_defaults(capsys):
+    from vadv2.service.cli import main
+    from vadv2.service.settings import Settings
+
+    with pytest.raises(SystemExit) as exit_:
+        main(["--help"])
+    assert exit_.value.code == 0
+    text = " ".join(capsys.readouterr().out.split())  # argparse wraps the lines
+    assert "--port PORT TCP port (default 8000; env VADV2_PORT)" in text
+    assert "(default 0.15; env VADV2_CONFIDENCE_THRESHOLD)" in text
+    assert "(default json; env VADV2_LOG_FORMAT)" in text
+    assert text.count("(default ") == len(Settings.model_fields)

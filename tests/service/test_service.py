@@ -267,6 +267,20 @@ def test_openapi_documents_plan_and_errors(live_server):
     assert row["minItems"] == row["maxItems"] == info["scene_groups"][0]["d_model"]
 
 
+def test_docs_load_swagger_ui_from_the_service_itself(live_server):
+    """/docs works offline: its script and stylesheet are served by the service, not a CDN."""
+    page = httpx.get(live_server.url + "/docs")
+    assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
+    assets = re.findall(r'<script src="([^"]+)"|<link[^>]*href="([^"]+)"', page.text)
+    urls = {u for pair in assets for u in pair if u}
+    assert "://" not in page.text and len(urls) == 3, urls  # the script, the stylesheet, the icon
+    kinds = {httpx.get(live_server.url + u).headers["content-type"].split(";")[0] for u in urls}
+    assert kinds == {"text/javascript", "text/css", "image/png"}
+    bundle = httpx.get(live_server.url + next(u for u in urls if u.endswith(".js")))
+    assert bundle.status_code == 200 and "SwaggerUIBundle" in bundle.text
+    assert "isOAS31" in bundle.text  # Swagger UI 5: renders the OpenAPI 3.1 document FastAPI writes
+
+
 def test_overload_gets_429_with_retry_after_and_deadlines_504(tiny_model_dir):
     server = LiveServer(tiny_model_dir, max_queue_size=1, max_batch_size=1, max_queue_delay_ms=0)
     try:
@@ -377,7 +391,11 @@ def test_logs_are_json_lines_with_request_ids(tiny_model_dir):
         assert post(server, scene_request(info, request_id="trace-me")).status_code == 200
     finally:
         out = server.stop()
-    lines = [json.loads(line) for line in out.splitlines() if line.startswith("{")]
+    # uvicorn's own lines too: JSON, and no field carries the ANSI colour codes (JSON escapes them
+    # as \u001b, so they are looked for in the decoded values).
+    lines = [json.loads(line) for line in out.splitlines()]
+    assert any(e["logger"] == "uvicorn.error" for e in lines)
+    assert "\x1b" not in out and not any("\x1b" in str(v) for e in lines for v in e.values())
     plans = [e for e in lines if e.get("msg") == "plan"]
     assert plans and plans[0]["request_id"] == "trace-me" and plans[0]["decision"] in ("learned", "fallback")
     assert all({"ts", "level", "logger", "msg"} <= set(e) for e in lines)
