@@ -99,7 +99,10 @@ def planner_parity(
     for g in model.config.active_groups:
         feeds[f"{g.name}_tokens"] = scene.tokens[g.name].numpy()
         feeds[f"{g.name}_mask"] = scene.masks[g.name].numpy()
-    logits, _, cand_logits, _ = sess.run(None, feeds)
+    # One scene at a time, as the service runs a request at max_batch_size 1: a dynamically
+    # quantised graph scales activations per batch tensor, so a batched run would measure another thing.
+    runs = [sess.run(None, {k: v[i : i + 1] for k, v in feeds.items()}) for i in range(len(images))]
+    logits, cand_logits = (np.concatenate([r[j] for r in runs]) for j in (0, 2))
     p_ref = _softmax(np.concatenate([ref, ref_cand], axis=1).astype(np.float64))  # (S, N + K)
     p_var = _softmax(np.concatenate([logits, cand_logits], axis=1).astype(np.float64))
     rows = np.arange(len(images))

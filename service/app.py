@@ -254,7 +254,7 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
     async def lifespan(app: FastAPI):
         start = time.perf_counter()
         state.engine = engine or Engine(
-            settings.model_dir, settings.intra_op_threads, settings.planner_variant
+            settings.model_dir, settings.intra_op_threads, settings.planner_variant, settings.max_batch_size
         )
         warm = state.engine.warm_up(settings.warmup_runs)
         info = state.engine.info

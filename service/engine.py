@@ -75,7 +75,7 @@ def load_manifest(model_dir: Path) -> ModelInfo:
 
 
 class Engine:
-    def __init__(self, model_dir: Path, threads: int, planner_variant: str = "fp32"):
+    def __init__(self, model_dir: Path, threads: int, planner_variant: str = "fp32", max_batch_size: int = 1):
         self.info = load_manifest(model_dir)
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = threads
@@ -83,8 +83,14 @@ class Engine:
         opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
 
         manifest = self.info.manifest
+        # Dynamic int8 quantises activations with one scale per batch tensor, so a request's scores
+        # would move with its batch neighbours and its padding: the gate measured it alone.
+        batched = max_batch_size > 1
         if planner_variant == "auto":  # the fastest graph that passed its parity gate
-            planner_variant = "int8" if manifest.variant_problem("int8") is None else "fp32"
+            planner_variant = "int8" if manifest.variant_problem("int8") is None and not batched else "fp32"
+        if planner_variant == "int8" and batched:
+            raise ModelDirError(f"{model_dir}: the int8 planner's scores depend on the rest of its batch; "
+                                f"serve it with max_batch_size 1 (got {max_batch_size}) or serve fp32")  # fmt: skip
         problem = manifest.variant_problem(planner_variant)
         if problem:
             raise ModelDirError(f"{model_dir}: {problem}; serve --planner-variant fp32")

@@ -112,6 +112,17 @@ def _scene(
         raise InputError(
             "scene_tokens", "send the scene either per group (scene) or ungrouped (scene_tokens)"
         )
+    flat_mask = arrays.get("scene_mask", getattr(req, "scene_mask", None))
+    group_masks = sorted(k for k in arrays if k.endswith("_mask") and k != "scene_mask")
+    # A mask of the other form would be silently ignored, and a padded token read as real.
+    if (scene is not None or grouped) and flat_mask is not None:
+        raise InputError(
+            "scene_mask", "goes with ungrouped scene_tokens; per-group masks go beside their group's tokens"
+        )
+    if flat is not None and group_masks:
+        raise InputError(
+            group_masks[0], "per-group masks go with per-group tokens; use scene_mask with scene_tokens"
+        )
     if scene is not None or grouped:
         given = dict(scene or {})
         scene_names = set(given) | grouped
@@ -124,9 +135,7 @@ def _scene(
             else:
                 out[g] = parse_scene_group(info, g, arrays[f"{g}_tokens"], arrays.get(f"{g}_mask"))
         return out
-    t, m = parse_scene_group(
-        info, "scene_tokens", flat, arrays.get("scene_mask", getattr(req, "scene_mask", None))
-    )
+    t, m = parse_scene_group(info, "scene_tokens", flat, flat_mask)
     total = sum(size for _, size in info.groups)
     if len(t) != total:
         raise InputError(
@@ -193,6 +202,11 @@ def decode(
     has_images = images is not None
     if has_scene == has_images:
         raise InputError("scene", "send exactly one of an encoded scene (scene or scene_tokens) or images")
+    masks = sorted(k for k in arrays if k.endswith("_mask")) or (
+        ["scene_mask"] if getattr(req, "scene_mask", None) is not None else []
+    )
+    if has_images and masks:
+        raise InputError(masks[0], "masks go with an encoded scene; images need none")
     rule_filter = getattr(req, "rule_filter", False)
     if rule_filter and not has_images:
         raise InputError(

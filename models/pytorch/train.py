@@ -207,6 +207,92 @@ def validate(
     return metrics
 
 
+class UsageError(ValueError):
+    """A flag combination or data folder training cannot use; main prints it in one line, exit 2."""
+
+
+def build_config(args, out: Path) -> tuple[VADv2Config, VADv2 | None]:
+    """The config from --tiny / the overrides, or from --init's checkpoint (whose vocabulary is
+    then the run's); returns it with the --init model, if any."""
+    init = load_checkpoint(args.init)[0] if args.init else None
+    if init is not None:
+        clashing = [f for f in ("tiny", "vocab_size", "vocabulary", "token_encoding") if getattr(args, f)]
+        if clashing or args.planner != init.config.planner:
+            drop = ", ".join("--" + f.replace("_", "-") for f in clashing) or "--planner"
+            raise UsageError(
+                f"--init {args.init} fixes the config, vocabulary and planner ({init.config.planner}); drop {drop}"
+            )
+        save_vocabulary(out / "vocabulary.npy", init.vocabulary.numpy(), init.config.dt,
+                        {"method": "reused", "source": str(args.init)})  # fmt: skip
+    config = init.config if init is not None else tiny_config() if args.tiny else VADv2Config()
+    overrides = {
+        "vocab_size": args.vocab_size, "train_vocab_subset": args.train_vocab_subset, "token_encoding": args.token_encoding,
+    }  # fmt: skip
+    return config.replace(planner=args.planner, **{k: v for k, v in overrides.items() if v is not None}), init
+
+
+def build_labels(
+    args, config: VADv2Config, train: DemoSplit, val: DemoSplit, out: Path, rank: int, world: int
+):
+    """(vocabulary, train targets, val targets). Rank 0 builds the vocabulary and labels; the
+    others wait and read the cached files."""
+    if rank == 0:
+        vocab = prepare_vocabulary(args, config, train, out)
+        train_targets = prepare_targets(train, vocab, out / "targets-train.npz", workers=os.cpu_count() or 1)
+        val_targets = prepare_targets(val, vocab, out / "targets-val.npz", workers=os.cpu_count() or 1)
+    if world > 1:
+        dist.barrier()
+    if rank != 0:
+        vocab = load_vocabulary(out / "vocabulary.npy")[0]
+        train_targets = prepare_targets(train, vocab, out / "targets-train.npz", 1)
+        val_targets = prepare_targets(val, vocab, out / "targets-val.npz", 1)
+    return vocab, train_targets, val_targets
+
+
+def train_step(args, config, ddp, model, optimizer, batch, generator, step: int, total_steps: int, device):
+    """One optimizer step; returns the loss parts."""
+    vocab_index, local, correction = sample_vocab_subset(
+        batch["target_index"].cpu(), config.vocab_size, config.train_vocab_subset, generator
+    )
+    vocab_index = None if vocab_index is None else vocab_index.to(device)
+    with autocast(args, device):
+        out_, pred = ddp(batch["images"], batch["navi"], batch["ego_state"], vocab_index)
+    parts = vadv2_loss(config, out_.float(), {k: v.float() for k, v in pred.items()}, batch, local.to(device),
+                       vocab_index, correction)  # fmt: skip
+    for g in optimizer.param_groups:
+        g["lr"] = lr_at(step, total_steps, args)
+    optimizer.zero_grad(set_to_none=True)
+    parts["total"].backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
+    optimizer.step()
+    return parts
+
+
+def save_epoch(
+    args, out: Path, model, optimizer, metrics: dict, history: list, best: float, world: int
+) -> float:
+    """last.pt, best.pt when validation improved, and resume.pt; returns the best validation loss."""
+    provenance = {
+        "data": str(args.data),
+        "data_manifest_sha256": {
+            str(f): hashlib.sha256((f / "manifest.json").read_bytes()).hexdigest()
+            for f in data_folders(args.data)
+        },
+        "seed": args.seed,
+        "args": vars(args),
+        "world_size": world,
+        "metrics": metrics,
+        "history": history,
+    }
+    save_checkpoint(out / "last.pt", model, provenance)
+    if metrics["val_total"] < best:
+        best = metrics["val_total"]
+        save_checkpoint(out / "best.pt", model, provenance)
+    torch.save({"optimizer": optimizer.state_dict(), "epoch": metrics["epoch"], "step": metrics["step"], "best": best,
+                "history": json.dumps(history)}, out / "resume.pt")  # fmt: skip
+    return best
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     rank, world, device = setup_distributed()
@@ -218,46 +304,15 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     try:
         train, val = load_split(args.data, "train"), load_split(args.data, "val")
-    except (FileNotFoundError, ValueError) as exc:
+        config, init = build_config(args, out)
+        if train.frames.shape[1:] != (config.image_height, config.image_width):
+            raise UsageError(f"data frames are {train.frames.shape[1:]}, the config expects "
+                             f"{(config.image_height, config.image_width)} (use --tiny for data made with vadv2-data --tiny)")  # fmt: skip
+    except (FileNotFoundError, ValueError) as exc:  # UsageError, or a data folder that is not one
         print(f"vadv2-train: error: {exc}", file=sys.stderr)  # noqa: T201
         return 2
-
-    init = load_checkpoint(args.init)[0] if args.init else None
-    if init is not None:
-        clashing = [
-            flag for flag in ("tiny", "vocab_size", "vocabulary", "token_encoding") if getattr(args, flag)
-        ]
-        if clashing or args.planner != init.config.planner:
-            print(f"vadv2-train: error: --init {args.init} fixes the config, vocabulary and planner "  # noqa: T201
-                  f"({init.config.planner}); drop {', '.join('--' + f.replace('_', '-') for f in clashing) or '--planner'}", file=sys.stderr)  # fmt: skip
-            return 2
-        save_vocabulary(
-            out / "vocabulary.npy",
-            init.vocabulary.numpy(),
-            init.config.dt,
-            {"method": "reused", "source": str(args.init)},
-        )
-    config = init.config if init is not None else tiny_config() if args.tiny else VADv2Config()
-    overrides = {
-        "vocab_size": args.vocab_size, "train_vocab_subset": args.train_vocab_subset, "token_encoding": args.token_encoding,
-    }  # fmt: skip
-    config = config.replace(planner=args.planner, **{k: v for k, v in overrides.items() if v is not None})
     spec = FeatureSpec.from_config(config)
-    if train.frames.shape[1:] != (config.image_height, config.image_width):
-        print(f"vadv2-train: error: data frames are {train.frames.shape[1:]}, the config expects "  # noqa: T201
-              f"{(config.image_height, config.image_width)} (use --tiny for data made with vadv2-data --tiny)", file=sys.stderr)  # fmt: skip
-        return 2
-    # Rank 0 builds the vocabulary and labels; the others wait and read the cached files.
-    if rank == 0:
-        vocab = prepare_vocabulary(args, config, train, out)
-        train_targets = prepare_targets(train, vocab, out / "targets-train.npz", workers=os.cpu_count() or 1)
-        val_targets = prepare_targets(val, vocab, out / "targets-val.npz", workers=os.cpu_count() or 1)
-    if world > 1:
-        dist.barrier()
-    if rank != 0:
-        vocab = load_vocabulary(out / "vocabulary.npy")[0]
-        train_targets = prepare_targets(train, vocab, out / "targets-train.npz", 1)
-        val_targets = prepare_targets(val, vocab, out / "targets-val.npz", 1)
+    vocab, train_targets, val_targets = build_labels(args, config, train, val, out, rank, world)
 
     torch.manual_seed(args.seed)
     model = VADv2(config, torch.from_numpy(vocab))
@@ -268,11 +323,8 @@ def main(argv: list[str] | None = None) -> int:
     model = model.to(device).train()
     optimizer = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
     steps_per_epoch = len(train) // (args.batch_size * world)
-    total_steps = (
-        steps_per_epoch * args.epochs
-        if not args.max_steps
-        else min(args.max_steps, steps_per_epoch * args.epochs)
-    )
+    total_steps = steps_per_epoch * args.epochs
+    total_steps = min(args.max_steps, total_steps) if args.max_steps else total_steps
     start_epoch, step, history, best = 0, 0, [], float("inf")
     if args.resume and (out / "resume.pt").exists():
         resumed, _ = load_checkpoint(out / "last.pt")
@@ -301,32 +353,11 @@ def main(argv: list[str] | None = None) -> int:
         for i in bar:
             if step >= total_steps:
                 break
-            batch = {
-                k: v.to(device)
-                for k, v in make_train(mine[i * args.batch_size : (i + 1) * args.batch_size]).items()
-            }
-            vocab_index, local, correction = sample_vocab_subset(
-                batch["target_index"].cpu(), config.vocab_size, config.train_vocab_subset, generator
+            rows = mine[i * args.batch_size : (i + 1) * args.batch_size]
+            batch = {k: v.to(device) for k, v in make_train(rows).items()}
+            parts = train_step(
+                args, config, ddp, model, optimizer, batch, generator, step, total_steps, device
             )
-            vocab_index = None if vocab_index is None else vocab_index.to(device)
-            with autocast(args, device):
-                out_, pred = ddp(batch["images"], batch["navi"], batch["ego_state"], vocab_index)
-            out_ = out_.float()
-            parts = vadv2_loss(
-                config,
-                out_,
-                {k: v.float() for k, v in pred.items()},
-                batch,
-                local.to(device),
-                vocab_index,
-                correction,
-            )
-            for g in optimizer.param_groups:
-                g["lr"] = lr_at(step, total_steps, args)
-            optimizer.zero_grad(set_to_none=True)
-            parts["total"].backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
-            optimizer.step()
             step += 1
             for k, v in parts.items():
                 v = float(v.detach())
@@ -334,32 +365,11 @@ def main(argv: list[str] | None = None) -> int:
             bar.set_postfix({k: f"{v:.3f}" for k, v in running.items()})
         if rank == 0:
             metrics = validate(model, make_val, val, val_index, args, device)
-            metrics.update(
-                epoch=epoch,
-                step=step,
-                train_seconds=time.perf_counter() - t0,
-                **{f"train_{k}": v for k, v in running.items()},
-            )
+            metrics.update(epoch=epoch, step=step, train_seconds=time.perf_counter() - t0,
+                           **{f"train_{k}": v for k, v in running.items()})  # fmt: skip
             history.append(metrics)
             log.info("epoch %d: %s", epoch, json.dumps({k: round(v, 4) for k, v in metrics.items()}))
-            provenance = {
-                "data": str(args.data),
-                "data_manifest_sha256": {
-                    str(f): hashlib.sha256((f / "manifest.json").read_bytes()).hexdigest()
-                    for f in data_folders(args.data)
-                },
-                "seed": args.seed,
-                "args": vars(args),
-                "world_size": world,
-                "metrics": metrics,
-                "history": history,
-            }
-            save_checkpoint(out / "last.pt", model, provenance)
-            if metrics["val_total"] < best:
-                best = metrics["val_total"]
-                save_checkpoint(out / "best.pt", model, provenance)
-            torch.save({"optimizer": optimizer.state_dict(), "epoch": epoch, "step": step, "best": best, "history": json.dumps(history)},
-                       out / "resume.pt")  # fmt: skip
+            best = save_epoch(args, out, model, optimizer, metrics, history, best, world)
         if world > 1:
             dist.barrier()
     if world > 1:

@@ -48,7 +48,7 @@ def test_a_variant_below_its_parity_gate_is_refused_and_auto_serves_fp32(tiny_mo
 
 
 def test_a_variant_that_passed_its_gate_is_served_by_default(tiny_model_dir, tmp_path):
-    from vadv2.service.engine import Engine
+    from vadv2.service.engine import Engine, ModelDirError
 
     model = _with_int8_figures(tiny_model_dir, tmp_path, near_tie_agreement=1.0, delta_top1_probability_p99=0.001,
                                decision_flips=0.0)  # fmt: skip
@@ -56,6 +56,10 @@ def test_a_variant_that_passed_its_gate_is_served_by_default(tiny_model_dir, tmp
 
     int8, fp32 = Engine(model, 1, "auto"), Engine(model, 1, "fp32")
     assert int8.planner_variant == "int8"
+    # Batched, dynamic int8's scores would depend on the batch: auto serves fp32, int8 is refused.
+    assert Engine(model, 1, "auto", max_batch_size=8).planner_variant == "fp32"
+    with pytest.raises(ModelDirError, match="depend on the rest of its batch"):
+        Engine(model, 1, "int8", max_batch_size=8)
     spec = fp32.info.spec
     feeds = fp32.scene_feeds(fp32.run_encoder(np.zeros((1, *spec.image_shape), np.uint8)))
     feeds.update(navi=spec.navi(0)[None], ego_state=np.zeros((1, len(spec.ego_state_fields)), np.float32),
