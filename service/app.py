@@ -10,39 +10,30 @@ import socket
 import time
 import uuid
 from contextlib import asynccontextmanager
-from typing import Annotated
 
-import numpy as np
-from fastapi import Depends, FastAPI, Query, Request
+from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import Response
-from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from pydantic import TypeAdapter
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
 
-from vadv2.contract.features import InputError
-
-from .batcher import Batcher, DeadlineExceeded, Overloaded, Pending
-from .decoding import SAFETENSORS, Decoder, decode_plan_body, read_body, unless_disconnected
+from . import routes
+from .batcher import Batcher
+from .decoding import Decoder
 from .docs import add_docs
 from .engine import Engine
 from .errors import ServiceError, error_response
-from .metrics import Metrics
-from .pipeline import PlanJob, encode
 from .protocol import (
     ErrorEnvelope,
-    GroupSpec,
-    Health,
-    ModelSummary,
     PlanBody,
     PlanRequest,
-    PlanResponse,
     V2InferRequest,
     served_schema,
 )
 from .settings import Settings
+from .state import State, get_state
 from .v2 import build_router
 
 log = logging.getLogger("vadv2.service")
@@ -56,99 +47,6 @@ ERRORS = {code: {"model": ErrorEnvelope, "description": text} for code, text in 
     405: "method not allowed", 422: "invalid field", 429: "queue full (Retry-After)", 500: "internal error", 503: "not ready (Retry-After)",
     504: "deadline exceeded before the request ran",
 }.items()}  # fmt: skip
-
-
-class State:
-    """Everything the lifespan creates: the routes reach it through `get_state`."""
-
-    def __init__(self, settings: Settings):
-        self.settings = settings
-        self.metrics = Metrics()
-        self.engine: Engine | None = None
-        self.decoder: Decoder | None = None
-        self.batcher: Batcher | None = None
-        self.ready = False
-        self.startup_seconds = 0.0
-        # Running average of the time one batch occupies the worker, for Retry-After and admission.
-        # Back-to-back batches are timed end to end, so the HTTP work that shares the cores with
-        # inference under load is counted (timing the graph alone underestimated by ~20 %).
-        self.batch_seconds = 0.05
-        self._last_batch_end = 0.0
-
-    def drain_estimate_s(self) -> float:
-        """Seconds until the current queue has drained: what a refused client should wait."""
-        batches = self.batcher.depth() / self.settings.max_batch_size if self.batcher else 1
-        return batches * self.batch_seconds
-
-    def on_batch(self, batch: list[Pending], started: float) -> None:
-        m = self.metrics
-        m.batch_size.observe(len(batch))
-        end = time.monotonic()
-        busy = started - self._last_batch_end < 0.005  # the worker went straight from one batch to this
-        self.batch_seconds = 0.9 * self.batch_seconds + 0.1 * (
-            end - (self._last_batch_end if busy else started)
-        )
-        self._last_batch_end = end
-        job = batch[0].job
-        m.inference.labels("planner").observe(job.timings.get("planner_ms", 0.0) / 1000.0)
-        if any(p.job.images is not None for p in batch):
-            m.inference.labels("encoder").observe(
-                max(p.job.timings.get("encoder_ms", 0.0) for p in batch) / 1000.0
-            )
-        for p in batch:
-            m.queue_wait.observe(max(started - p.job.arrival - p.job.decode_ms / 1000.0, 0.0))
-
-    async def run(self, request: Request, jobs: list[PlanJob], field: str) -> list[tuple[dict, float]]:
-        """decode -> **admit -> submit -> wait** -> encode: the steps /plan and v2 share, so both
-        refuse alike. Admission refuses now (429) what would expire in the queue; a full queue is
-        429 with none of the jobs left queued; a missed deadline 504; non-finite scores 422 on `field`.
-        Returns (row, started) per job."""
-        wait, deadline = self.drain_estimate_s(), min(j.deadline for j in jobs)
-        # 1.2: margin for the estimate's own error; a refused request costs a retry, a late one a 504.
-        if (
-            self.batcher.depth()
-            and time.monotonic() + 1.2 * (wait + len(jobs) * self.batch_seconds) > deadline
-        ):
-            self.metrics.rejections.labels("would_miss_deadline").inc()
-            raise ServiceError(429, "overloaded", f"estimated queue wait {wait * 1000:.0f} ms would miss the deadline",
-                               retry_after=wait)  # fmt: skip
-        futures = []
-        for job in jobs:
-            try:
-                futures.append(self.batcher.submit(job))
-            except Overloaded as exc:
-                for f in futures:  # the rows already queued are dropped by the batcher, not run
-                    f.cancel()
-                self.metrics.rejections.labels("queue_full").inc()
-                raise ServiceError(429, "overloaded", str(exc), retry_after=wait) from None
-        self.metrics.queue_depth.set(self.batcher.depth())
-        try:
-            results = await unless_disconnected(
-                request,
-                asyncio.wait_for(asyncio.gather(*futures), timeout=max(deadline - time.monotonic(), 0) + 5.0),
-            )
-        except (DeadlineExceeded, asyncio.TimeoutError) as exc:
-            raise ServiceError(504, "deadline_exceeded", str(exc) or "deadline exceeded") from None
-        finally:
-            self.metrics.queue_depth.set(self.batcher.depth())
-        if time.monotonic() > deadline:
-            self.metrics.rejections.labels("deadline").inc()
-            raise ServiceError(504, "deadline_exceeded", "the plan was computed after the request's deadline")
-        for row, _ in results:
-            if (
-                not np.isfinite(row["probabilities"]).all()
-                or not np.isfinite(row["candidate_probabilities"]).all()
-            ):
-                raise ServiceError(
-                    422, "validation_error", "the inputs drove the planner to non-finite scores", field
-                )
-        return results
-
-    def on_expired(self, _: Pending) -> None:
-        self.metrics.rejections.labels("deadline").inc()
-
-    def on_dropped(self, _: Pending) -> None:
-        self.metrics.rejections.labels("client_gone").inc()
 
 
 INSTANCE_HEADER = b"x-vadv2-instance"
@@ -237,11 +135,55 @@ def _document_bodies(app: FastAPI, state: State) -> None:
     app.openapi = openapi
 
 
-def get_state(request: Request) -> State:
-    return request.app.state.vadv2
+def install_error_handlers(app: FastAPI) -> None:
+    """Every error in the one envelope; the disconnect handler counts and logs at info."""
 
+    @app.exception_handler(ServiceError)
+    async def _service_error(request: Request, exc: ServiceError):
+        return error_response(
+            exc.status, exc.type, exc.message, exc.field, request.headers.get("x-request-id"), exc.retry_after
+        )
 
-StateDep = Annotated[State, Depends(get_state)]
+    @app.exception_handler(RequestValidationError)
+    async def _validation_error(request: Request, exc: RequestValidationError):
+        first = exc.errors()[0]
+        loc = ".".join(str(p) for p in first["loc"] if p != "body")
+        return error_response(
+            422,
+            "validation_error",
+            f"{loc}: {first['msg']}",
+            loc or None,
+            request.headers.get("x-request-id"),
+        )
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(request: Request, exc: StarletteHTTPException):
+        # The router's own 404 (no such route) and 405 (no such method), in the one envelope.
+        type_ = {404: "not_found", 405: "method_not_allowed"}.get(exc.status_code, "http_error")
+        response = error_response(exc.status_code, type_, f"{request.method} {request.url.path}: {exc.detail}",
+                                  None, request.headers.get("x-request-id"))  # fmt: skip
+        response.headers.update(exc.headers or {})  # Allow, for a 405
+        return response
+
+    @app.exception_handler(ClientDisconnect)
+    async def _client_gone(request: Request, exc: ClientDisconnect):
+        # Not an error of ours: an info line without traceback and a counter of its own. The
+        # response is never delivered (the connection is gone).
+        route = request.scope.get("route")
+        get_state(request).metrics.client_disconnects.labels(
+            route.path if route is not None else "unmatched"
+        ).inc()
+        log.info("client disconnected", extra={"request_id": request.headers.get("x-request-id"), "path": request.url.path})  # fmt: skip
+        return Response(status_code=CLIENT_GONE)
+
+    @app.exception_handler(Exception)
+    async def _internal_error(request: Request, exc: Exception):
+        # The id joins the client's error to the traceback in our log.
+        request_id = request.headers.get("x-request-id") or uuid.uuid4().hex
+        log.exception("internal error", extra={"request_id": request_id, "path": request.url.path})
+        return error_response(
+            500, "internal_error", "internal error; the traceback is in the server log", None, request_id
+        )
 
 
 def create_app(settings: Settings | None = None, engine: Engine | None = None) -> FastAPI:
@@ -281,116 +223,9 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
     add_docs(app)
 
     app.add_middleware(Instrument, state=state)
-
-    @app.exception_handler(ServiceError)
-    async def _service_error(request: Request, exc: ServiceError):
-        return error_response(
-            exc.status, exc.type, exc.message, exc.field, request.headers.get("x-request-id"), exc.retry_after
-        )
-
-    @app.exception_handler(RequestValidationError)
-    async def _validation_error(request: Request, exc: RequestValidationError):
-        first = exc.errors()[0]
-        loc = ".".join(str(p) for p in first["loc"] if p != "body")
-        return error_response(
-            422,
-            "validation_error",
-            f"{loc}: {first['msg']}",
-            loc or None,
-            request.headers.get("x-request-id"),
-        )
-
-    @app.exception_handler(StarletteHTTPException)
-    async def _http_error(request: Request, exc: StarletteHTTPException):
-        # The router's own 404 (no such route) and 405 (no such method), in the one envelope.
-        type_ = {404: "not_found", 405: "method_not_allowed"}.get(exc.status_code, "http_error")
-        response = error_response(exc.status_code, type_, f"{request.method} {request.url.path}: {exc.detail}",
-                                  None, request.headers.get("x-request-id"))  # fmt: skip
-        response.headers.update(exc.headers or {})  # Allow, for a 405
-        return response
-
-    @app.exception_handler(ClientDisconnect)
-    async def _client_gone(request: Request, exc: ClientDisconnect):
-        # Not an error of ours: an info line without traceback and a counter of its own. The
-        # response is never delivered (the connection is gone).
-        route = request.scope.get("route")
-        state.metrics.client_disconnects.labels(route.path if route is not None else "unmatched").inc()
-        log.info("client disconnected", extra={"request_id": request.headers.get("x-request-id"), "path": request.url.path})  # fmt: skip
-        return Response(status_code=CLIENT_GONE)
-
-    @app.exception_handler(Exception)
-    async def _internal_error(request: Request, exc: Exception):
-        # The id joins the client's error to the traceback in our log.
-        request_id = request.headers.get("x-request-id") or uuid.uuid4().hex
-        log.exception("internal error", extra={"request_id": request_id, "path": request.url.path})
-        return error_response(
-            500, "internal_error", "internal error; the traceback is in the server log", None, request_id
-        )
-
-    @app.post("/plan", response_model=PlanResponse, response_model_exclude_none=True,
-              openapi_extra={"requestBody": {"content": {
-                  "application/json": {"schema": {"$ref": "#/components/schemas/PlanBody"}},
-                  SAFETENSORS: {"schema": {"type": "string", "format": "binary"},
-                                "description": "safetensors: tensors named as the JSON fields (or <group>_tokens/_mask), no "
-                                               "others; the PlanRequest fields as JSON strings in __metadata__"}},
-                  "required": True}})  # fmt: skip
-    async def plan(request: Request, st: StateDep) -> Response:
-        """Plan from an encoded scene or from sensor images."""
-        arrival = time.monotonic()
-        if not st.ready:
-            raise ServiceError(503, "not_ready", "model is loading or shutting down", retry_after=1)
-        body = await read_body(request, st.settings.max_body_bytes)
-        ctype = request.headers.get("content-type", "application/json").split(";")[0].strip()
-        try:
-            job = await unless_disconnected(request, st.decoder.run(decode_plan_body, body, ctype, arrival))
-        except InputError as exc:
-            raise ServiceError.from_input(exc) from None
-        [(row, started)] = await st.run(request, [job], "scene")
-        response = encode(job, row, st.engine.info, started)
-        st.metrics.decisions.labels(response.decision.planner).inc()
-        log.info("plan", extra={"request_id": job.request_id, "decision": response.decision.planner, "top1": response.confidence.top1,
-                                "total_ms": round(response.timings.total_ms, 2), "batch_size": response.timings.batch_size})  # fmt: skip
-        # Serialised here, once: returning the model would make FastAPI validate it again.
-        return Response(response.model_dump_json(exclude_none=True), media_type="application/json")
-
-    @app.get("/healthz", response_model=Health)
-    async def healthz() -> Health:
-        """Liveness: the process answers."""
-        return Health(status="alive")
-
-    @app.get("/readyz", response_model=Health)
-    async def readyz(st: StateDep):
-        """Readiness: the model is loaded and warmed up."""
-        if not st.ready:
-            return error_response(503, "not_ready", "model is loading or shutting down", retry_after=1)
-        return Health(status="ready")
-
-    @app.get("/model", response_model=ModelSummary, response_model_exclude_none=True)
-    async def model(
-        st: StateDep,
-        vocabulary: Annotated[bool, Query(description="include the (N, T, 2) vocabulary")] = False,
-    ):
-        """The served model: identity, inputs and their units, and optionally the vocabulary."""
-        if st.engine is None:
-            raise ServiceError(503, "not_ready", "model is loading", retry_after=1)
-        info = st.engine.info
-        m = info.manifest
-        return ModelSummary(
-            name=info.name, version=info.version, checksum=info.checksum, vocabulary_size=len(info.vocabulary),
-            num_waypoints=info.vocabulary.shape[1], dt=info.dt, navi_classes=list(info.spec.navi_classes),
-            ego_state_fields=list(info.spec.ego_state_fields),
-            scene_groups=[GroupSpec(name=g, default_size=s, d_model=info.d_model) for g, s in info.groups],
-            image_shape=list(info.spec.image_shape), config=m.config.to_dict(), planner_inputs=m.planner.inputs, encoder_inputs=m.encoder.inputs,
-            planner_variant=st.engine.planner_variant, parity=m.parity, vocabulary=info.vocabulary.tolist() if vocabulary else None,
-        )  # fmt: skip
-
+    install_error_handlers(app)
+    app.include_router(routes.router)
     app.include_router(build_router(get_state))
     _document_bodies(app, state)
-
-    @app.get("/metrics", include_in_schema=False)
-    async def metrics(st: StateDep):
-        if st.batcher is not None:
-            st.metrics.queue_depth.set(st.batcher.depth())
-        return Response(generate_latest(st.metrics.registry), media_type=CONTENT_TYPE_LATEST)
 
     return app

@@ -366,9 +366,13 @@ def served_schema(components: dict, *, groups: list[tuple[str, int]], d_model: i
                              "description": f"ungrouped ({total}, {d_model}) tokens in cascade order {dict(groups)}"}  # fmt: skip
     scene["scene_mask"] = {"anyOf": [{"type": "array", "items": flag, "minItems": total, "maxItems": total}, b64,
                                      {"type": "null"}], "description": scene["scene_mask"]["description"]}  # fmt: skip
-    # An encoded scene comes either per group or ungrouped: exactly one of the two.
+    # An encoded scene comes either per group or ungrouped: exactly one of the two, and scene_mask
+    # only with the ungrouped form (per-group masks sit beside their tokens).
     components["ScenePlanRequest"]["oneOf"] = [
-        {"required": ["scene"], "not": {"required": ["scene_tokens"]}},
+        {
+            "required": ["scene"],
+            "not": {"anyOf": [{"required": ["scene_tokens"]}, {"required": ["scene_mask"]}]},
+        },
         {"required": ["scene_tokens"], "not": {"required": ["scene"]}},
     ]
     components["ImagePlanRequest"]["properties"]["images"] = {"anyOf": [frames, {"$ref": "#/components/schemas/B64Tensor"}, encoded],

@@ -1,0 +1,90 @@
+"""The service's own routes: /plan, health, /model and /metrics (OIP v2 is in v2.py)."""
+
+from __future__ import annotations
+
+import logging
+import time
+from typing import Annotated
+
+from fastapi import APIRouter, Query, Request
+from fastapi.responses import Response
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+
+from vadv2.contract.features import InputError
+
+from .decoding import SAFETENSORS, decode_plan_body, read_body, unless_disconnected
+from .errors import ServiceError, error_response
+from .pipeline import encode
+from .protocol import GroupSpec, Health, ModelSummary, PlanResponse
+from .state import StateDep
+
+log = logging.getLogger("vadv2.service")
+router = APIRouter()
+
+
+@router.post("/plan", response_model=PlanResponse, response_model_exclude_none=True,
+          openapi_extra={"requestBody": {"content": {
+              "application/json": {"schema": {"$ref": "#/components/schemas/PlanBody"}},
+              SAFETENSORS: {"schema": {"type": "string", "format": "binary"},
+                            "description": "safetensors: tensors named as the JSON fields (or <group>_tokens/_mask), no "
+                                           "others; the PlanRequest fields as JSON strings in __metadata__"}},
+              "required": True}})  # fmt: skip
+async def plan(request: Request, st: StateDep) -> Response:
+    """Plan from an encoded scene or from sensor images."""
+    arrival = time.monotonic()
+    if not st.ready:
+        raise ServiceError(503, "not_ready", "model is loading or shutting down", retry_after=1)
+    body = await read_body(request, st.settings.max_body_bytes)
+    ctype = request.headers.get("content-type", "application/json").split(";")[0].strip()
+    try:
+        job = await unless_disconnected(request, st.decoder.run(decode_plan_body, body, ctype, arrival))
+    except InputError as exc:
+        raise ServiceError.from_input(exc) from None
+    [(row, started)] = await st.run(request, [job], "scene")
+    response = encode(job, row, st.engine.info, started)
+    st.metrics.decisions.labels(response.decision.planner).inc()
+    log.info("plan", extra={"request_id": job.request_id, "decision": response.decision.planner, "top1": response.confidence.top1,
+                            "total_ms": round(response.timings.total_ms, 2), "batch_size": response.timings.batch_size})  # fmt: skip
+    # Serialised here, once: returning the model would make FastAPI validate it again.
+    return Response(response.model_dump_json(exclude_none=True), media_type="application/json")
+
+
+@router.get("/healthz", response_model=Health)
+async def healthz() -> Health:
+    """Liveness: the process answers."""
+    return Health(status="alive")
+
+
+@router.get("/readyz", response_model=Health)
+async def readyz(st: StateDep):
+    """Readiness: the model is loaded and warmed up."""
+    if not st.ready:
+        return error_response(503, "not_ready", "model is loading or shutting down", retry_after=1)
+    return Health(status="ready")
+
+
+@router.get("/model", response_model=ModelSummary, response_model_exclude_none=True)
+async def model(
+    st: StateDep,
+    vocabulary: Annotated[bool, Query(description="include the (N, T, 2) vocabulary")] = False,
+):
+    """The served model: identity, inputs and their units, and optionally the vocabulary."""
+    if st.engine is None:
+        raise ServiceError(503, "not_ready", "model is loading", retry_after=1)
+    info = st.engine.info
+    m = info.manifest
+    return ModelSummary(
+        name=info.name, version=info.version, checksum=info.checksum, vocabulary_size=len(info.vocabulary),
+        num_waypoints=info.vocabulary.shape[1], dt=info.dt, navi_classes=list(info.spec.navi_classes),
+        ego_state_fields=list(info.spec.ego_state_fields),
+        scene_groups=[GroupSpec(name=g, default_size=s, d_model=info.d_model) for g, s in info.groups],
+        image_shape=list(info.spec.image_shape), config=m.config.to_dict(), planner_inputs=m.planner.inputs, encoder_inputs=m.encoder.inputs,
+        planner_variant=st.engine.planner_variant, parity=m.parity, vocabulary=info.vocabulary.tolist() if vocabulary else None,
+    )  # fmt: skip
+
+
+@router.get("/metrics", include_in_schema=False)
+async def metrics(st: StateDep):
+    if st.batcher is not None:
+        st.metrics.queue_depth.set(st.batcher.depth())
+    return Response(generate_latest(st.metrics.registry), media_type=CONTENT_TYPE_LATEST)

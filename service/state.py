@@ -1,0 +1,120 @@
+"""What the lifespan creates and every route reaches through `get_state`: settings, metrics, the
+engine, the decoder and the batcher, and the one path /plan and v2 share from admission to the
+scored rows."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from typing import Annotated
+
+import numpy as np
+from fastapi import Depends, Request
+
+from .batcher import Batcher, DeadlineExceeded, Overloaded, Pending
+from .decoding import Decoder, unless_disconnected
+from .engine import Engine
+from .errors import ServiceError
+from .metrics import Metrics
+from .pipeline import PlanJob
+from .settings import Settings
+
+
+class State:
+    """Everything the lifespan creates: the routes reach it through `get_state`."""
+
+    def __init__(self, settings: Settings):
+        self.settings = settings
+        self.metrics = Metrics()
+        self.engine: Engine | None = None
+        self.decoder: Decoder | None = None
+        self.batcher: Batcher | None = None
+        self.ready = False
+        self.startup_seconds = 0.0
+        # Running average of the time one batch occupies the worker, for Retry-After and admission.
+        # Back-to-back batches are timed end to end, so the HTTP work that shares the cores with
+        # inference under load is counted (timing the graph alone underestimated by ~20 %).
+        self.batch_seconds = 0.05
+        self._last_batch_end = 0.0
+
+    def drain_estimate_s(self) -> float:
+        """Seconds until the current queue has drained: what a refused client should wait."""
+        batches = self.batcher.depth() / self.settings.max_batch_size if self.batcher else 1
+        return batches * self.batch_seconds
+
+    def on_batch(self, batch: list[Pending], started: float) -> None:
+        m = self.metrics
+        m.batch_size.observe(len(batch))
+        end = time.monotonic()
+        busy = started - self._last_batch_end < 0.005  # the worker went straight from one batch to this
+        self.batch_seconds = 0.9 * self.batch_seconds + 0.1 * (
+            end - (self._last_batch_end if busy else started)
+        )
+        self._last_batch_end = end
+        job = batch[0].job
+        m.inference.labels("planner").observe(job.timings.get("planner_ms", 0.0) / 1000.0)
+        if any(p.job.images is not None for p in batch):
+            m.inference.labels("encoder").observe(
+                max(p.job.timings.get("encoder_ms", 0.0) for p in batch) / 1000.0
+            )
+        for p in batch:
+            m.queue_wait.observe(max(started - p.job.arrival - p.job.decode_ms / 1000.0, 0.0))
+
+    async def run(self, request: Request, jobs: list[PlanJob], field: str) -> list[tuple[dict, float]]:
+        """decode -> **admit -> submit -> wait** -> encode: the steps /plan and v2 share, so both
+        refuse alike. Admission refuses now (429) what would expire in the queue; a full queue is
+        429 with none of the jobs left queued; a missed deadline 504; non-finite scores 422 on `field`.
+        Returns (row, started) per job."""
+        wait, deadline = self.drain_estimate_s(), min(j.deadline for j in jobs)
+        # 1.2: margin for the estimate's own error; a refused request costs a retry, a late one a 504.
+        if (
+            self.batcher.depth()
+            and time.monotonic() + 1.2 * (wait + len(jobs) * self.batch_seconds) > deadline
+        ):
+            self.metrics.rejections.labels("would_miss_deadline").inc()
+            raise ServiceError(429, "overloaded", f"estimated queue wait {wait * 1000:.0f} ms would miss the deadline",
+                               retry_after=wait)  # fmt: skip
+        futures = []
+        for job in jobs:
+            try:
+                futures.append(self.batcher.submit(job))
+            except Overloaded as exc:
+                for f in futures:  # the rows already queued are dropped by the batcher, not run
+                    f.cancel()
+                self.metrics.rejections.labels("queue_full").inc()
+                raise ServiceError(429, "overloaded", str(exc), retry_after=wait) from None
+        self.metrics.queue_depth.set(self.batcher.depth())
+        try:
+            results = await unless_disconnected(
+                request,
+                asyncio.wait_for(asyncio.gather(*futures), timeout=max(deadline - time.monotonic(), 0) + 5.0),
+            )
+        except (DeadlineExceeded, asyncio.TimeoutError) as exc:
+            raise ServiceError(504, "deadline_exceeded", str(exc) or "deadline exceeded") from None
+        finally:
+            self.metrics.queue_depth.set(self.batcher.depth())
+        if time.monotonic() > deadline:
+            self.metrics.rejections.labels("deadline").inc()
+            raise ServiceError(504, "deadline_exceeded", "the plan was computed after the request's deadline")
+        for row, _ in results:
+            if (
+                not np.isfinite(row["probabilities"]).all()
+                or not np.isfinite(row["candidate_probabilities"]).all()
+            ):
+                raise ServiceError(
+                    422, "validation_error", "the inputs drove the planner to non-finite scores", field
+                )
+        return results
+
+    def on_expired(self, _: Pending) -> None:
+        self.metrics.rejections.labels("deadline").inc()
+
+    def on_dropped(self, _: Pending) -> None:
+        self.metrics.rejections.labels("client_gone").inc()
+
+
+def get_state(request: Request) -> State:
+    return request.app.state.vadv2
+
+
+StateDep = Annotated[State, Depends(get_state)]
