@@ -210,3 +210,11 @@ def live_server(tiny_model_dir):
     server = LiveServer(tiny_model_dir, max_batch_size=8, max_queue_delay_ms=5)
     yield server
     server.stop()
+
+
+@pytest.fixture(scope="session")
+def info(live_server):
+    """The shared server's GET /model."""
+    import httpx
+
+    return httpx.get(live_server.url + "/model").json()

@@ -1,0 +1,78 @@
+"""The Open Inference Protocol v2 routes (KServe / Triton) of a real vadv2-serve on loopback."""
+
+import json
+
+import httpx
+import numpy as np
+
+
+def v2_inputs(info, b=2, seed=0):
+    rng = np.random.default_rng(seed)
+    d = info["scene_groups"][0]["d_model"]
+    arrays = {}
+    for g in info["scene_groups"]:
+        arrays[f"{g['name']}_tokens"] = rng.normal(size=(b, g["default_size"], d)).astype(np.float32)
+        arrays[f"{g['name']}_mask"] = np.ones((b, g["default_size"]), bool)
+    arrays["navi"] = np.eye(len(info["navi_classes"]), dtype=np.float32)[[0] * b]
+    arrays["ego_state"] = np.tile(np.array([22.0, 0.1, 0.0, 0.0, 0.0], np.float32), (b, 1))
+    return arrays
+
+
+V2_TYPES = {np.dtype("float32"): "FP32", np.dtype("bool"): "BOOL"}
+
+
+def test_open_inference_protocol_v2_json_and_binary(live_server, info):
+    base = live_server.url + "/v2"
+    assert (
+        httpx.get(base + "/health/live").status_code == 200
+        and httpx.get(base + "/health/ready").status_code == 200
+    )
+    meta = httpx.get(base + "/models/vadv2").json()
+    assert meta["platform"] == "onnxruntime_onnx" and {"navi", "ego_state", "agent_tokens"} <= {
+        i["name"] for i in meta["inputs"]
+    }
+    assert httpx.get(base + "/models/other").status_code == 404
+    arrays = v2_inputs(info)
+    req = {"id": "r1", "inputs": [{"name": k, "shape": list(v.shape), "datatype": V2_TYPES[v.dtype], "data": v.ravel().tolist()}
+                                  for k, v in arrays.items()], "outputs": [{"name": "probabilities"}]}  # fmt: skip
+    r = httpx.post(base + "/models/vadv2/infer", json=req)
+    assert r.status_code == 200, r.text
+    out = r.json()["outputs"][0]
+    probs_json = np.asarray(out["data"], np.float32).reshape(out["shape"])
+    assert probs_json.shape == (2, 64) and np.allclose(probs_json.sum(-1), 1, atol=1e-4)
+    # The binary tensor extension, as tritonclient sends it.
+    header = {"inputs": [{"name": k, "shape": list(v.shape), "datatype": V2_TYPES[v.dtype], "parameters": {"binary_data_size": v.nbytes}}
+                         for k, v in arrays.items()], "outputs": [{"name": "probabilities", "parameters": {"binary_data": True}}]}  # fmt: skip
+    head = json.dumps(header).encode()
+    body = head + b"".join(v.tobytes() for v in arrays.values())
+    r = httpx.post(base + "/models/vadv2/infer", content=body,
+                   headers={"Inference-Header-Content-Length": str(len(head)), "content-type": "application/octet-stream"})  # fmt: skip
+    assert r.status_code == 200, r.text
+    n = int(r.headers["inference-header-content-length"])
+    meta = json.loads(r.content[:n])
+    probs_bin = np.frombuffer(r.content[n:], "<f4").reshape(meta["outputs"][0]["shape"])
+    np.testing.assert_allclose(probs_bin, probs_json, rtol=1e-5)
+    bad = {"inputs": [{"name": "navi", "shape": [1, 6], "datatype": "FP32", "data": [1, 0, 0, 0, 0, 0]}]}
+    r = httpx.post(base + "/models/vadv2/infer", json=bad)
+    assert r.status_code == 422 and "missing" in r.json()["error"]["message"]
+
+
+def test_tritonclient_works_unchanged(live_server, info):
+    import tritonclient.http as triton
+
+    client = triton.InferenceServerClient(url=live_server.url.removeprefix("http://"))
+    assert client.is_server_live() and client.is_server_ready() and client.is_model_ready("vadv2")
+    assert client.get_model_metadata("vadv2")["name"] == "vadv2"
+    arrays = v2_inputs(info, b=3, seed=2)
+    inputs = []
+    for k, v in arrays.items():
+        t = triton.InferInput(k, list(v.shape), V2_TYPES[v.dtype])
+        t.set_data_from_numpy(v, binary_data=True)
+        inputs.append(t)
+    result = client.infer("vadv2", inputs, outputs=[triton.InferRequestedOutput("probabilities", binary_data=True),
+                                                     triton.InferRequestedOutput("logits", binary_data=False)])  # fmt: skip
+    probs, logits = result.as_numpy("probabilities"), result.as_numpy("logits")
+    assert probs.shape == (3, 64) and logits.shape == (3, 64)
+    np.testing.assert_allclose(
+        probs, np.exp(logits) / np.exp(logits).sum(-1, keepdims=True), rtol=1e-4, atol=1e-6
+    )
