@@ -86,8 +86,13 @@ class Requests:
         for g in self.model["scene_groups"]:
             n = g["default_size"] * g["d_model"]
             raw = struct.pack(f"<{n}f", *(self.rng.gauss(0, 1) for _ in range(n)))
-            scene[g["name"]] = {"tokens": {"b64": base64.b64encode(raw).decode(), "shape": [g["default_size"], g["d_model"]],
-                                           "dtype": "float32"}}  # fmt: skip
+            scene[g["name"]] = {
+                "tokens": {
+                    "b64": base64.b64encode(raw).decode(),
+                    "shape": [g["default_size"], g["d_model"]],
+                    "dtype": "float32",
+                }
+            }
         return {**self.common(), "scene": scene, **extra}
 
     def images(self, **extra) -> dict:
@@ -101,17 +106,21 @@ class Requests:
 
 def plan(base: str) -> None:
     r = Requests(base)
-    print(f"model {r.model['name']}/{r.model['version']} checksum {r.model['checksum'][:12]}, "
-          f"groups {[(g['name'], g['default_size'], g['d_model']) for g in r.model['scene_groups']]}, "
-          f"images {r.model['image_shape']}")  # fmt: skip
+    print(
+        f"model {r.model['name']}/{r.model['version']} checksum {r.model['checksum'][:12]}, "
+        f"groups {[(g['name'], g['default_size'], g['d_model']) for g in r.model['scene_groups']]}, "
+        f"images {r.model['image_shape']}"
+    )
     for kind, body in (("scene", r.scene()), ("images (PNG)", r.images())):
         code, resp = call("POST", f"{base}/plan", body)
         if code != 200 or not resp.get("trajectories"):
             sys.exit(f"/plan {kind} -> {code} {json.dumps(resp)[:300]}")
         t = resp["timings"]
-        print(f"/plan {kind}: 200, {len(resp['trajectories'])} trajectories, top1 {resp['confidence']['top1']:.3f}, "
-              f"decision {resp['decision']['planner']}, encoder {t['encoder_ms']:.1f} ms, planner {t['planner_ms']:.1f} ms, "
-              f"total {t['total_ms']:.1f} ms")  # fmt: skip
+        print(
+            f"/plan {kind}: 200, {len(resp['trajectories'])} trajectories, top1 {resp['confidence']['top1']:.3f}, "
+            f"decision {resp['decision']['planner']}, encoder {t['encoder_ms']:.1f} ms, planner {t['planner_ms']:.1f} ms, "
+            f"total {t['total_ms']:.1f} ms"
+        )
     code, resp = call("POST", f"{base}/plan", {"navi": "nowhere"})
     err = resp.get("error", {}) if isinstance(resp, dict) else {}
     if not (400 <= code < 500 and err.get("code") == code and err.get("type") and err.get("message")):

@@ -66,11 +66,16 @@ def export_graph(
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation and tracer notes
         torch.onnx.export(
-            module, example, str(path),
-            input_names=[s["name"] for s in inputs], output_names=[s["name"] for s in outputs],
+            module,
+            example,
+            str(path),
+            input_names=[s["name"] for s in inputs],
+            output_names=[s["name"] for s in outputs],
             dynamic_axes={**_dynamic_axes(inputs), **out_axes},
-            opset_version=OPSET, do_constant_folding=True, dynamo=False,
-        )  # fmt: skip
+            opset_version=OPSET,
+            do_constant_folding=True,
+            dynamo=False,
+        )
     fold_constants(path)
     import onnx
 
@@ -166,11 +171,22 @@ def _write_graphs(model: VADv2, target: Path, inputs: tuple[np.ndarray, ...]) ->
     for g in model.config.active_groups:
         example_scene += [scene.tokens[g.name], scene.masks[g.name]]
     planner_example = (*example_scene, *(torch.from_numpy(a[:2]) for a in (navi, ego, candidates)))
-    export_graph(PlannerGraph(model), planner_example, planner_inputs(model), planner_outputs(model),
-                 target / "planner.onnx")  # fmt: skip
+    export_graph(
+        PlannerGraph(model),
+        planner_example,
+        planner_inputs(model),
+        planner_outputs(model),
+        target / "planner.onnx",
+    )
     # The encoder's token counts are fixed by its architecture; only the batch is dynamic.
-    export_graph(EncoderGraph(model), (torch.from_numpy(images[:2]),), encoder_inputs(model), encoder_outputs(model),
-                 target / "encoder.onnx", dynamic_outputs=False)  # fmt: skip
+    export_graph(
+        EncoderGraph(model),
+        (torch.from_numpy(images[:2]),),
+        encoder_inputs(model),
+        encoder_outputs(model),
+        target / "encoder.onnx",
+        dynamic_outputs=False,
+    )
     np.save(target / "vocabulary.npy", model.vocabulary.numpy().astype(np.float32))
     log.info("exported graphs in %.1f s", time.perf_counter() - start)
 
@@ -187,19 +203,33 @@ def _gated_int8(
         figures = figures.model_copy(update={"forced": bool(failures)})
     else:
         (target / "planner.int8.onnx").unlink()
-    log.log(logging.WARNING if failures else logging.INFO, "int8 planner: %s",
-            "passes the parity gate" if not failures else
-            f"fails the parity gate ({'; '.join(failures)}): {'written anyway (--force)' if force else 'not written'}")  # fmt: skip
+    log.log(
+        logging.WARNING if failures else logging.INFO,
+        "int8 planner: %s",
+        "passes the parity gate"
+        if not failures
+        else f"fails the parity gate ({'; '.join(failures)}): {'written anyway (--force)' if force else 'not written'}",
+    )
     return figures
 
 
-def _write_manifest(model: VADv2, target: Path, name: str, version: str, checkpoint: Path, provenance: dict,
-                    files: dict[str, str], parity: Parity) -> None:  # fmt: skip
+def _write_manifest(
+    model: VADv2,
+    target: Path,
+    name: str,
+    version: str,
+    checkpoint: Path,
+    provenance: dict,
+    files: dict[str, str],
+    parity: Parity,
+) -> None:
     import onnx
     import onnxruntime
 
-    entries = {k: FileEntry(path=v, sha256=sha256_file(target / v), bytes=(target / v).stat().st_size)
-               for k, v in files.items()}  # fmt: skip
+    entries = {
+        k: FileEntry(path=v, sha256=sha256_file(target / v), bytes=(target / v).stat().st_size)
+        for k, v in files.items()
+    }
     Manifest(
         name=name,
         version=version,
@@ -218,7 +248,7 @@ def _write_manifest(model: VADv2, target: Path, name: str, version: str, checkpo
             "onnx": onnx.__version__,
             "onnxruntime": onnxruntime.__version__,
             "numpy": np.__version__,
-        },  # fmt: skip
+        },
         parity=parity,
     ).write(target)
 
@@ -236,8 +266,12 @@ def main(argv: list[str] | None = None) -> int:
         prog="vadv2-export",
         description="Export a VADv2 checkpoint to an ONNX model directory for vadv2-serve.",
     )
-    parser.add_argument("checkpoint", nargs="?", default=str(DEFAULT_CHECKPOINT),
-                        help=f"checkpoint written by vadv2-train (default: the shipped {DEFAULT_CHECKPOINT.name})")  # fmt: skip
+    parser.add_argument(
+        "checkpoint",
+        nargs="?",
+        default=str(DEFAULT_CHECKPOINT),
+        help=f"checkpoint written by vadv2-train (default: the shipped {DEFAULT_CHECKPOINT.name})",
+    )
     parser.add_argument(
         "--out",
         default="runs/model_repository",
@@ -257,9 +291,11 @@ def main(argv: list[str] | None = None) -> int:
         help="write a variant that fails the parity gate anyway (for study: the service still refuses to serve it)",
     )
     parser.add_argument(
-        "--threshold", type=float, default=DEFAULT_CONFIDENCE_THRESHOLD,
+        "--threshold",
+        type=float,
+        default=DEFAULT_CONFIDENCE_THRESHOLD,
         help=f"switching threshold at which parity counts flipped decisions (default {DEFAULT_CONFIDENCE_THRESHOLD})",
-    )  # fmt: skip
+    )
     parser.add_argument(
         "--optimize",
         action="store_true",
@@ -276,8 +312,18 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     torch.set_num_threads(max(torch.get_num_threads(), 1))
     try:
-        target = export(Path(args.checkpoint), Path(args.out), args.name, args.version, args.int8, args.optimize,
-                        Path(args.data) if args.data else None, args.parity_samples, args.force, args.threshold)  # fmt: skip
+        target = export(
+            Path(args.checkpoint),
+            Path(args.out),
+            args.name,
+            args.version,
+            args.int8,
+            args.optimize,
+            Path(args.data) if args.data else None,
+            args.parity_samples,
+            args.force,
+            args.threshold,
+        )
     except (CheckpointError, ParityError, FileExistsError, FileNotFoundError, ValueError) as exc:
         print(f"vadv2-export: error: {exc}", file=sys.stderr)  # noqa: T201
         return 2

@@ -126,6 +126,8 @@ def planner_parity(
         threshold=threshold,
     )
     if require_top1 and result.top1_agreement < 1.0:
-        raise ParityError(f"{path.name}: top-1 agrees with PyTorch on only {result.top1_agreement:.1%} of {len(images)} samples "
-                          f"(max abs logit diff {result.max_abs_logit_diff:.2e}); refusing to write a model that plans differently")  # fmt: skip
+        raise ParityError(
+            f"{path.name}: top-1 agrees with PyTorch on only {result.top1_agreement:.1%} of {len(images)} samples "
+            f"(max abs logit diff {result.max_abs_logit_diff:.2e}); refusing to write a model that plans differently"
+        )
     return result

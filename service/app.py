@@ -30,8 +30,8 @@ from .protocol import (
     PlanBody,
     PlanRequest,
     V2InferRequest,
-    served_schema,
 )
+from .schema import served_schema
 from .settings import Settings
 from .state import State, get_state
 from .v2 import build_router
@@ -42,11 +42,21 @@ UNINSTRUMENTED = {"/metrics", "/healthz", "/readyz", "/v2/health/live", "/v2/hea
 # Not an HTTP status a client sees: the client has gone. The disconnect handler answers with it so
 # Instrument counts the request as a disconnect, not under any status class.
 CLIENT_GONE = 499
-ERRORS = {code: {"model": ErrorEnvelope, "description": text} for code, text in {
-    400: "malformed body", 404: "unknown model", 413: "body too large", 415: "unsupported content type",
-    405: "method not allowed", 422: "invalid field", 429: "queue full (Retry-After)", 500: "internal error", 503: "not ready (Retry-After)",
-    504: "deadline exceeded before the request ran",
-}.items()}  # fmt: skip
+ERRORS = {
+    code: {"model": ErrorEnvelope, "description": text}
+    for code, text in {
+        400: "malformed body",
+        404: "unknown model",
+        413: "body too large",
+        415: "unsupported content type",
+        405: "method not allowed",
+        422: "invalid field",
+        429: "queue full (Retry-After)",
+        500: "internal error",
+        503: "not ready (Retry-After)",
+        504: "deadline exceeded before the request ran",
+    }.items()
+}
 
 
 INSTANCE_HEADER = b"x-vadv2-instance"
@@ -117,18 +127,29 @@ def _document_bodies(app: FastAPI, state: State) -> None:
             title=app.title, version=app.version, description=app.description, routes=app.routes
         )
         components = schema.setdefault("components", {}).setdefault("schemas", {})
-        for name, adapter in (("PlanBody", TypeAdapter(PlanBody)), ("PlanRequest", TypeAdapter(PlanRequest)),
-                              ("V2InferRequest", TypeAdapter(V2InferRequest))):  # fmt: skip
+        for name, adapter in (
+            ("PlanBody", TypeAdapter(PlanBody)),
+            ("PlanRequest", TypeAdapter(PlanRequest)),
+            ("V2InferRequest", TypeAdapter(V2InferRequest)),
+        ):
             js = adapter.json_schema(ref_template="#/components/schemas/{model}")
             components.update(js.pop("$defs", {}))
             components[name] = js
         if state.engine is None:
             return schema
         info, settings = state.engine.info, state.settings
-        served_schema(components, groups=info.groups, d_model=info.d_model, navi_classes=list(info.spec.navi_classes),
-                      ego_fields=list(info.spec.ego_state_fields), image_shape=tuple(info.spec.image_shape),
-                      num_waypoints=info.vocabulary.shape[1], max_candidates=settings.max_candidates,
-                      max_top_k=settings.max_top_k, threshold_range=(settings.threshold_min, settings.threshold_max))  # fmt: skip
+        served_schema(
+            components,
+            groups=info.groups,
+            d_model=info.d_model,
+            navi_classes=list(info.spec.navi_classes),
+            ego_fields=list(info.spec.ego_state_fields),
+            image_shape=tuple(info.spec.image_shape),
+            num_waypoints=info.vocabulary.shape[1],
+            max_candidates=settings.max_candidates,
+            max_top_k=settings.max_top_k,
+            threshold_range=(settings.threshold_min, settings.threshold_max),
+        )
         app.openapi_schema = schema
         return schema
 
@@ -160,8 +181,13 @@ def install_error_handlers(app: FastAPI) -> None:
     async def _http_error(request: Request, exc: StarletteHTTPException):
         # The router's own 404 (no such route) and 405 (no such method), in the one envelope.
         type_ = {404: "not_found", 405: "method_not_allowed"}.get(exc.status_code, "http_error")
-        response = error_response(exc.status_code, type_, f"{request.method} {request.url.path}: {exc.detail}",
-                                  None, request.headers.get("x-request-id"))  # fmt: skip
+        response = error_response(
+            exc.status_code,
+            type_,
+            f"{request.method} {request.url.path}: {exc.detail}",
+            None,
+            request.headers.get("x-request-id"),
+        )
         response.headers.update(exc.headers or {})  # Allow, for a 405
         return response
 
@@ -173,7 +199,10 @@ def install_error_handlers(app: FastAPI) -> None:
         get_state(request).metrics.client_disconnects.labels(
             route.path if route is not None else "unmatched"
         ).inc()
-        log.info("client disconnected", extra={"request_id": request.headers.get("x-request-id"), "path": request.url.path})  # fmt: skip
+        log.info(
+            "client disconnected",
+            extra={"request_id": request.headers.get("x-request-id"), "path": request.url.path},
+        )
         return Response(status_code=CLIENT_GONE)
 
     @app.exception_handler(Exception)
@@ -200,25 +229,51 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
         )
         warm = state.engine.warm_up(settings.warmup_runs)
         info = state.engine.info
-        state.metrics.model_info.info({"name": info.name, "version": info.version, "checksum": info.checksum,
-                                       "planner_variant": state.engine.planner_variant})  # fmt: skip
-        state.batcher = Batcher(state.engine, settings.max_batch_size, settings.max_queue_delay_ms, settings.max_queue_size,
-                                on_batch=state.on_batch, on_expired=state.on_expired, on_dropped=state.on_dropped)  # fmt: skip
+        state.metrics.model_info.info(
+            {
+                "name": info.name,
+                "version": info.version,
+                "checksum": info.checksum,
+                "planner_variant": state.engine.planner_variant,
+            }
+        )
+        state.batcher = Batcher(
+            state.engine,
+            settings.max_batch_size,
+            settings.max_queue_delay_ms,
+            settings.max_queue_size,
+            on_batch=state.on_batch,
+            on_expired=state.on_expired,
+            on_dropped=state.on_dropped,
+        )
         state.batcher.start()
         state.decoder = Decoder(info, settings)
         await asyncio.to_thread(state.decoder.warm_up)
         state.startup_seconds = time.perf_counter() - start
         state.ready = True
-        log.info("serving %s v%s (%s planner) from %s (warm-up %.2f s, ready in %.2f s)", info.name, info.version,
-                 state.engine.planner_variant, settings.model_dir, warm, state.startup_seconds)  # fmt: skip
+        log.info(
+            "serving %s v%s (%s planner) from %s (warm-up %.2f s, ready in %.2f s)",
+            info.name,
+            info.version,
+            state.engine.planner_variant,
+            settings.model_dir,
+            warm,
+            state.startup_seconds,
+        )
         yield
         state.ready = False
         await asyncio.to_thread(state.batcher.drain, 30.0)
         await asyncio.to_thread(state.decoder.close)
 
     # docs_url=None: add_docs serves /docs from local files (FastAPI's loads from a CDN).
-    app = FastAPI(title="vadv2-serve", version="0.1.0", lifespan=lifespan, responses=ERRORS, docs_url=None,
-                  description="VADv2 probabilistic planning over onnxruntime. Frames: ego, x forward, y left, metres, seconds.")  # fmt: skip
+    app = FastAPI(
+        title="vadv2-serve",
+        version="0.1.0",
+        lifespan=lifespan,
+        responses=ERRORS,
+        docs_url=None,
+        description="VADv2 probabilistic planning over onnxruntime. Frames: ego, x forward, y left, metres, seconds.",
+    )
     app.state.vadv2 = state
     add_docs(app)
 

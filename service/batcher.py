@@ -93,10 +93,16 @@ def collect(
 
 
 class Batcher:
-    def __init__(self, engine: Engine, max_batch_size: int, max_queue_delay_ms: float, max_queue_size: int,
-                 on_batch: Callable[[list[Pending], float], None] | None = None,
-                 on_expired: Callable[[Pending], None] | None = None,
-                 on_dropped: Callable[[Pending], None] | None = None):  # fmt: skip
+    def __init__(
+        self,
+        engine: Engine,
+        max_batch_size: int,
+        max_queue_delay_ms: float,
+        max_queue_size: int,
+        on_batch: Callable[[list[Pending], float], None] | None = None,
+        on_expired: Callable[[Pending], None] | None = None,
+        on_dropped: Callable[[Pending], None] | None = None,
+    ):
         self.engine = engine
         self.max_batch_size = max_batch_size
         self.max_delay_s = max_queue_delay_ms / 1000.0

@@ -115,9 +115,16 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     signal.signal(signal.SIGTERM, _drained)
     # log_config=None: uvicorn's own loggers go through our handler (JSON lines too).
-    uvicorn.run(create_app(settings, engine), host=settings.host, port=settings.port, log_level=settings.log_level,
-                timeout_graceful_shutdown=30, log_config=None, timeout_keep_alive=settings.keep_alive_s,
-                http=bounded_http(settings.header_timeout_s, settings.body_timeout_s))  # fmt: skip
+    uvicorn.run(
+        create_app(settings, engine),
+        host=settings.host,
+        port=settings.port,
+        log_level=settings.log_level,
+        timeout_graceful_shutdown=30,
+        log_config=None,
+        timeout_keep_alive=settings.keep_alive_s,
+        http=bounded_http(settings.header_timeout_s, settings.body_timeout_s),
+    )
     return 0
 
 

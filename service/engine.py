@@ -89,8 +89,10 @@ class Engine:
         if planner_variant == "auto":  # the fastest graph that passed its parity gate
             planner_variant = "int8" if manifest.variant_problem("int8") is None and not batched else "fp32"
         if planner_variant == "int8" and batched:
-            raise ModelDirError(f"{model_dir}: the int8 planner's scores depend on the rest of its batch; "
-                                f"serve it with max_batch_size 1 (got {max_batch_size}) or serve fp32")  # fmt: skip
+            raise ModelDirError(
+                f"{model_dir}: the int8 planner's scores depend on the rest of its batch; "
+                f"serve it with max_batch_size 1 (got {max_batch_size}) or serve fp32"
+            )
         problem = manifest.variant_problem(planner_variant)
         if problem:
             raise ModelDirError(f"{model_dir}: {problem}; serve --planner-variant fp32")
@@ -133,7 +135,10 @@ class Engine:
         images = np.zeros((1, *spec.image_shape), np.uint8)
         for _ in range(runs):
             feeds = self.scene_feeds(self.run_encoder(images))
-            feeds.update(navi=spec.navi(0)[None], ego_state=np.zeros((1, len(spec.ego_state_fields)), np.float32),
-                         candidates=np.zeros((1, 0, self.info.vocabulary.shape[1], 2), np.float32))  # fmt: skip
+            feeds.update(
+                navi=spec.navi(0)[None],
+                ego_state=np.zeros((1, len(spec.ego_state_fields)), np.float32),
+                candidates=np.zeros((1, 0, self.info.vocabulary.shape[1], 2), np.float32),
+            )
             self.run_planner(feeds)
         return time.perf_counter() - start

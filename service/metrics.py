@@ -30,13 +30,25 @@ class Metrics:
     def __init__(self) -> None:
         r = self.registry = CollectorRegistry()
         self.request_duration = Histogram(
-            "vadv2_request_duration_seconds", "HTTP request duration by route and status class", ["route", "status_class"],
-            buckets=LATENCY_BUCKETS, registry=r,
-        )  # fmt: skip
-        self.queue_wait = Histogram("vadv2_queue_wait_seconds", "time from arrival to the start of the request's batch",
-                                    buckets=LATENCY_BUCKETS, registry=r)  # fmt: skip
-        self.inference = Histogram("vadv2_inference_duration_seconds", "graph run time per micro-batch", ["stage"],
-                                   buckets=LATENCY_BUCKETS, registry=r)  # fmt: skip
+            "vadv2_request_duration_seconds",
+            "HTTP request duration by route and status class",
+            ["route", "status_class"],
+            buckets=LATENCY_BUCKETS,
+            registry=r,
+        )
+        self.queue_wait = Histogram(
+            "vadv2_queue_wait_seconds",
+            "time from arrival to the start of the request's batch",
+            buckets=LATENCY_BUCKETS,
+            registry=r,
+        )
+        self.inference = Histogram(
+            "vadv2_inference_duration_seconds",
+            "graph run time per micro-batch",
+            ["stage"],
+            buckets=LATENCY_BUCKETS,
+            registry=r,
+        )
         self.batch_size = Histogram(
             "vadv2_batch_size",
             "requests per micro-batch",

@@ -335,11 +335,18 @@ def encode(job: PlanJob, row: dict[str, np.ndarray], info: ModelInfo, started: f
     for rank, idx in enumerate(top, 1):
         is_vocab = idx < n
         traj = info.vocabulary[idx] if is_vocab else job.candidates[idx - n]
-        ranked.append(RankedTrajectory(
-            rank=rank, source="vocabulary" if is_vocab else "candidate", index=int(idx if is_vocab else idx - n),
-            probability=float(probs[idx]),
-            waypoints=[Waypoint(t=float(t), x=float(x), y=float(y)) for t, (x, y) in zip(steps, traj, strict=True)],
-        ))  # fmt: skip
+        ranked.append(
+            RankedTrajectory(
+                rank=rank,
+                source="vocabulary" if is_vocab else "candidate",
+                index=int(idx if is_vocab else idx - n),
+                probability=float(probs[idx]),
+                waypoints=[
+                    Waypoint(t=float(t), x=float(x), y=float(y))
+                    for t, (x, y) in zip(steps, traj, strict=True)
+                ],
+            )
+        )
     # Confidence is the model's, over the unfiltered distribution (the paper's switching signal).
     conf = confidence_of(probs)
     learned = conf.top1 >= job.threshold
@@ -350,12 +357,21 @@ def encode(job: PlanJob, row: dict[str, np.ndarray], info: ModelInfo, started: f
     encode_ms = (time.perf_counter() - t0) * 1000.0
     now = time.monotonic()
     timings = Timings(
-        queue_ms=max((started - job.arrival) * 1000.0 - job.decode_ms, 0.0), decode_ms=job.decode_ms, encoder_ms=job.timings.get("encoder_ms", 0.0),
-        planner_ms=job.timings.get("planner_ms", 0.0), encode_ms=encode_ms, total_ms=(now - job.arrival) * 1000.0,
+        queue_ms=max((started - job.arrival) * 1000.0 - job.decode_ms, 0.0),
+        decode_ms=job.decode_ms,
+        encoder_ms=job.timings.get("encoder_ms", 0.0),
+        planner_ms=job.timings.get("planner_ms", 0.0),
+        encode_ms=encode_ms,
+        total_ms=(now - job.arrival) * 1000.0,
         batch_size=int(job.timings.get("batch_size", 1)),
-    )  # fmt: skip
+    )
     return PlanResponse(
-        request_id=job.request_id, trajectories=ranked, confidence=conf, decision=decision,
-        model=ModelRef(name=info.name, version=info.version, checksum=info.checksum), timings=timings,
-        distribution=[float(p) for p in vocab_probs] if job.return_distribution else None, rule_filter=report,
-    )  # fmt: skip
+        request_id=job.request_id,
+        trajectories=ranked,
+        confidence=conf,
+        decision=decision,
+        model=ModelRef(name=info.name, version=info.version, checksum=info.checksum),
+        timings=timings,
+        distribution=[float(p) for p in vocab_probs] if job.return_distribution else None,
+        rule_filter=report,
+    )

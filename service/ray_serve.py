@@ -30,9 +30,14 @@ from .cli import app_factory
 from .settings import Settings
 
 DEPLOYMENT_KEYS = {
-    "num_replicas", "min_replicas", "max_replicas", "target_ongoing_requests", "max_ongoing_requests",
-    "max_queued_requests", "num_cpus",
-}  # fmt: skip
+    "num_replicas",
+    "min_replicas",
+    "max_replicas",
+    "target_ongoing_requests",
+    "max_ongoing_requests",
+    "max_queued_requests",
+    "num_cpus",
+}
 
 
 def deployment_options(args: dict) -> tuple[dict, dict[str, str]]:

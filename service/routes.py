@@ -22,13 +22,24 @@ log = logging.getLogger("vadv2.service")
 router = APIRouter()
 
 
-@router.post("/plan", response_model=PlanResponse, response_model_exclude_none=True,
-          openapi_extra={"requestBody": {"content": {
-              "application/json": {"schema": {"$ref": "#/components/schemas/PlanBody"}},
-              SAFETENSORS: {"schema": {"type": "string", "format": "binary"},
-                            "description": "safetensors: tensors named as the JSON fields (or <group>_tokens/_mask), no "
-                                           "others; the PlanRequest fields as JSON strings in __metadata__"}},
-              "required": True}})  # fmt: skip
+@router.post(
+    "/plan",
+    response_model=PlanResponse,
+    response_model_exclude_none=True,
+    openapi_extra={
+        "requestBody": {
+            "content": {
+                "application/json": {"schema": {"$ref": "#/components/schemas/PlanBody"}},
+                SAFETENSORS: {
+                    "schema": {"type": "string", "format": "binary"},
+                    "description": "safetensors: tensors named as the JSON fields (or <group>_tokens/_mask), no "
+                    "others; the PlanRequest fields as JSON strings in __metadata__",
+                },
+            },
+            "required": True,
+        }
+    },
+)
 async def plan(request: Request, st: StateDep) -> Response:
     """Plan from an encoded scene or from sensor images."""
     arrival = time.monotonic()
@@ -43,8 +54,16 @@ async def plan(request: Request, st: StateDep) -> Response:
     [(row, started)] = await st.run(request, [job], "scene")
     response = encode(job, row, st.engine.info, started)
     st.metrics.decisions.labels(response.decision.planner).inc()
-    log.info("plan", extra={"request_id": job.request_id, "decision": response.decision.planner, "top1": response.confidence.top1,
-                            "total_ms": round(response.timings.total_ms, 2), "batch_size": response.timings.batch_size})  # fmt: skip
+    log.info(
+        "plan",
+        extra={
+            "request_id": job.request_id,
+            "decision": response.decision.planner,
+            "top1": response.confidence.top1,
+            "total_ms": round(response.timings.total_ms, 2),
+            "batch_size": response.timings.batch_size,
+        },
+    )
     # Serialised here, once: returning the model would make FastAPI validate it again.
     return Response(response.model_dump_json(exclude_none=True), media_type="application/json")
 
@@ -74,13 +93,23 @@ async def model(
     info = st.engine.info
     m = info.manifest
     return ModelSummary(
-        name=info.name, version=info.version, checksum=info.checksum, vocabulary_size=len(info.vocabulary),
-        num_waypoints=info.vocabulary.shape[1], dt=info.dt, navi_classes=list(info.spec.navi_classes),
+        name=info.name,
+        version=info.version,
+        checksum=info.checksum,
+        vocabulary_size=len(info.vocabulary),
+        num_waypoints=info.vocabulary.shape[1],
+        dt=info.dt,
+        navi_classes=list(info.spec.navi_classes),
         ego_state_fields=list(info.spec.ego_state_fields),
         scene_groups=[GroupSpec(name=g, default_size=s, d_model=info.d_model) for g, s in info.groups],
-        image_shape=list(info.spec.image_shape), config=m.config.to_dict(), planner_inputs=m.planner.inputs, encoder_inputs=m.encoder.inputs,
-        planner_variant=st.engine.planner_variant, parity=m.parity, vocabulary=info.vocabulary.tolist() if vocabulary else None,
-    )  # fmt: skip
+        image_shape=list(info.spec.image_shape),
+        config=m.config.to_dict(),
+        planner_inputs=m.planner.inputs,
+        encoder_inputs=m.encoder.inputs,
+        planner_variant=st.engine.planner_variant,
+        parity=m.parity,
+        vocabulary=info.vocabulary.tolist() if vocabulary else None,
+    )
 
 
 @router.get("/metrics", include_in_schema=False)

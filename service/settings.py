@@ -28,9 +28,10 @@ class Settings(BaseSettings):
         default_factory=default_model_dir, description="exported model directory (vadv2-export output)"
     )
     planner_variant: str = Field(
-        "auto", pattern="^(auto|fp32|int8)$",
+        "auto",
+        pattern="^(auto|fp32|int8)$",
         description="planner graph: fp32, int8 (refused unless it passed its parity gate at export), or auto: int8 where it passed, else fp32",
-    )  # fmt: skip
+    )
     threads: int = Field(0, ge=0, le=256, description="onnxruntime intra-op threads (0: all cores)")
     # 1, measured: the default planner at batch 8 takes 124 ms per sample against 82 ms at batch 1
     # on 2 cores (B x 4096 x D activations fall out of cache), so on CPU batching costs throughput.

@@ -72,8 +72,12 @@ class State:
             and time.monotonic() + 1.2 * (wait + len(jobs) * self.batch_seconds) > deadline
         ):
             self.metrics.rejections.labels("would_miss_deadline").inc()
-            raise ServiceError(429, "overloaded", f"estimated queue wait {wait * 1000:.0f} ms would miss the deadline",
-                               retry_after=wait)  # fmt: skip
+            raise ServiceError(
+                429,
+                "overloaded",
+                f"estimated queue wait {wait * 1000:.0f} ms would miss the deadline",
+                retry_after=wait,
+            )
         futures = []
         for job in jobs:
             try:

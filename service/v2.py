@@ -81,10 +81,14 @@ def build_router(get_state) -> APIRouter:
     async def metadata(name: str, request: Request) -> V2ModelMetadata:
         info = check_model(get_state(request), name)
         m = info.manifest.planner
-        meta = [V2TensorMeta(name=s.name, datatype=V2_NAMES[np.dtype(DTYPES[s.dtype])], shape=_shape(s.shape))
-                for s in m.inputs]  # fmt: skip
-        outs = [V2TensorMeta(name=s.name, datatype=V2_NAMES[np.dtype(DTYPES[s.dtype])], shape=_shape(s.shape))
-                for s in m.outputs]  # fmt: skip
+        meta = [
+            V2TensorMeta(name=s.name, datatype=V2_NAMES[np.dtype(DTYPES[s.dtype])], shape=_shape(s.shape))
+            for s in m.inputs
+        ]
+        outs = [
+            V2TensorMeta(name=s.name, datatype=V2_NAMES[np.dtype(DTYPES[s.dtype])], shape=_shape(s.shape))
+            for s in m.outputs
+        ]
         return V2ModelMetadata(
             name=info.name, versions=[info.version], platform="onnxruntime_onnx", inputs=meta, outputs=outs
         )
@@ -97,10 +101,22 @@ def build_router(get_state) -> APIRouter:
             raise ServiceError(503, "not_ready", "model is loading or shutting down", retry_after=1)
         return Health(status="ready")
 
-    @router.post("/models/{name}/infer", response_model=V2InferResponse, openapi_extra={"requestBody": {"required": True, "content": {
-        "application/json": {"schema": {"$ref": "#/components/schemas/V2InferRequest"}},
-        "application/octet-stream": {"schema": {"type": "string", "format": "binary"},
-                                     "description": "binary tensor extension: JSON header (Inference-Header-Content-Length bytes) + raw tensors"}}}})  # fmt: skip
+    @router.post(
+        "/models/{name}/infer",
+        response_model=V2InferResponse,
+        openapi_extra={
+            "requestBody": {
+                "required": True,
+                "content": {
+                    "application/json": {"schema": {"$ref": "#/components/schemas/V2InferRequest"}},
+                    "application/octet-stream": {
+                        "schema": {"type": "string", "format": "binary"},
+                        "description": "binary tensor extension: JSON header (Inference-Header-Content-Length bytes) + raw tensors",
+                    },
+                },
+            }
+        },
+    )
     async def infer(name: str, request: Request):
         arrival = time.monotonic()
         st = get_state(request)
@@ -218,11 +234,22 @@ def _jobs(info, settings, tensors: dict[str, np.ndarray], request_id, arrival: f
             raise InputError("ego_state", str(exc)) from None
         if np.abs(ego).max(initial=0) > MAX_INPUT_ABS:
             raise InputError("ego_state", f"values beyond +-{MAX_INPUT_ABS:g}")
-        jobs.append(PlanJob(
-            request_id=f"{request_id or 'v2'}[{i}]", navi=parse_navi(info, tensors["navi"][i].astype(np.float32)), ego_state=ego,
-            candidates=c, scene=scene, images=None, top_k=1, threshold=settings.confidence_threshold,
-            return_distribution=False, rule_filter=False, arrival=arrival, deadline=arrival + settings.deadline_ms / 1000.0,
-        ))  # fmt: skip
+        jobs.append(
+            PlanJob(
+                request_id=f"{request_id or 'v2'}[{i}]",
+                navi=parse_navi(info, tensors["navi"][i].astype(np.float32)),
+                ego_state=ego,
+                candidates=c,
+                scene=scene,
+                images=None,
+                top_k=1,
+                threshold=settings.confidence_threshold,
+                return_distribution=False,
+                rule_filter=False,
+                arrival=arrival,
+                deadline=arrival + settings.deadline_ms / 1000.0,
+            )
+        )
     return jobs
 
 

@@ -87,8 +87,25 @@ def tiny_data(tmp_path_factory):
     from vadv2.models.data.generate import main as generate
 
     out = tmp_path_factory.mktemp("demos")
-    rc = generate(["--out", str(out), "--tiny", "--train-episodes", "6", "--val-episodes", "2", "--test-episodes", "2",
-                   "--duration", "15", "--workers", "2", "--scenes", "highway-2lane,merge"])  # fmt: skip
+    rc = generate(
+        [
+            "--out",
+            str(out),
+            "--tiny",
+            "--train-episodes",
+            "6",
+            "--val-episodes",
+            "2",
+            "--test-episodes",
+            "2",
+            "--duration",
+            "15",
+            "--workers",
+            "2",
+            "--scenes",
+            "highway-2lane,merge",
+        ]
+    )
     assert rc == 0
     return out
 
@@ -100,8 +117,25 @@ def tiny_run(tiny_data, tmp_path_factory):
     from vadv2.models.train import main as train
 
     out = tmp_path_factory.mktemp("run")
-    rc = train(["--data", str(tiny_data), "--out", str(out), "--tiny", "--epochs", "4", "--batch-size", "16",
-                "--warmup-steps", "5", "--lr", "2e-3", "--val-samples", "64"])  # fmt: skip
+    rc = train(
+        [
+            "--data",
+            str(tiny_data),
+            "--out",
+            str(out),
+            "--tiny",
+            "--epochs",
+            "4",
+            "--batch-size",
+            "16",
+            "--warmup-steps",
+            "5",
+            "--lr",
+            "2e-3",
+            "--val-samples",
+            "64",
+        ]
+    )
     assert rc == 0
     return out
 

@@ -109,8 +109,14 @@ def help_text(argv: list[str]) -> str:
 
 def test_the_readme_has_what_this_test_reads():
     assert len(BASH) >= 8 and len(OURS) >= 15
-    assert {Path(argv[0]).name for argv in OURS} >= {"vadv2-serve", "vadv2-data", "vadv2-train", "vadv2-eval",
-                                                    "vadv2-export", "vadv2-loadtest"}  # fmt: skip
+    assert {Path(argv[0]).name for argv in OURS} >= {
+        "vadv2-serve",
+        "vadv2-data",
+        "vadv2-train",
+        "vadv2-eval",
+        "vadv2-export",
+        "vadv2-loadtest",
+    }
 
 
 def test_every_tool_of_ours_runs_from_the_readme_venv():

@@ -58,9 +58,23 @@ def main() -> int:
     report: dict = {"threads": args.threads, "duration_s": args.duration}
 
     url = f"http://127.0.0.1:{args.port}"
-    single = subprocess.Popen([sys.executable, "-m", "vadv2.service.cli", "--model-dir", args.model_dir,
-                               "--port", str(args.port), "--threads", str(args.threads)], env=env,
-                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)  # fmt: skip
+    single = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "vadv2.service.cli",
+            "--model-dir",
+            args.model_dir,
+            "--port",
+            str(args.port),
+            "--threads",
+            str(args.threads),
+        ],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     try:
         wait_ready(url, single, "/readyz")
         report["vadv2_serve_c1"] = measure(url, 1, args.duration)
@@ -70,9 +84,19 @@ def main() -> int:
     # Ray logs a lot: a pipe nobody reads would fill and block it.
     with open(args.ray_log, "w") as log:
         for replicas in (1, args.replicas):
-            ray = subprocess.Popen([str(Path(sys.executable).with_name("serve")), "run", "vadv2.service.ray_serve:app_builder", f"num_replicas={replicas}",
-                                    f"threads={args.threads}", f"model_dir={Path(args.model_dir).resolve()}"], env=env,
-                                   stdout=log, stderr=subprocess.STDOUT)  # fmt: skip
+            ray = subprocess.Popen(
+                [
+                    str(Path(sys.executable).with_name("serve")),
+                    "run",
+                    "vadv2.service.ray_serve:app_builder",
+                    f"num_replicas={replicas}",
+                    f"threads={args.threads}",
+                    f"model_dir={Path(args.model_dir).resolve()}",
+                ],
+                env=env,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+            )
             try:
                 wait_ready(RAY_URL, ray, "/readyz")
                 report[f"ray_{replicas}_replicas_c1"] = measure(RAY_URL, 1, args.duration)
@@ -86,10 +110,14 @@ def main() -> int:
     report["overhead_p50_ratio"] = ray1["p50_ms"] / base["p50_ms"]
     for key, r in report.items():
         if isinstance(r, dict):
-            print(f"{key:24s} {r['throughput_rps']:6.1f} req/s  p50 {r['p50_ms']:7.1f} ms  p99 {r['p99_ms']:7.1f} ms  "
-                  f"errors {r['errors']}  instances {len(r['instances'])}")  # fmt: skip
-    print(f"Ray Serve overhead at concurrency 1: {report['overhead_p50_ms']:+.1f} ms p50 "
-          f"({report['overhead_p50_ratio']:.2f}x)")  # fmt: skip
+            print(
+                f"{key:24s} {r['throughput_rps']:6.1f} req/s  p50 {r['p50_ms']:7.1f} ms  p99 {r['p99_ms']:7.1f} ms  "
+                f"errors {r['errors']}  instances {len(r['instances'])}"
+            )
+    print(
+        f"Ray Serve overhead at concurrency 1: {report['overhead_p50_ms']:+.1f} ms p50 "
+        f"({report['overhead_p50_ratio']:.2f}x)"
+    )
     if args.out:
         Path(args.out).write_text(json.dumps(report, indent=2))
     return 0

@@ -98,9 +98,11 @@ def bare(model_dir: Path, threads: int, duration: float, rates: list[float]) -> 
         str(model_dir / manifest.path_of("planner")), opts, providers=["CPUExecutionProvider"]
     )
     rng = np.random.default_rng(0)
-    feeds = {"navi": np.eye(len(c.navi_classes), dtype=np.float32)[:1],
-             "ego_state": np.array([[22.0] + [0.0] * (len(c.ego_state_fields) - 1)], np.float32),
-             "candidates": np.zeros((1, 0, c.num_waypoints, 2), np.float32)}  # fmt: skip
+    feeds = {
+        "navi": np.eye(len(c.navi_classes), dtype=np.float32)[:1],
+        "ego_state": np.array([[22.0] + [0.0] * (len(c.ego_state_fields) - 1)], np.float32),
+        "candidates": np.zeros((1, 0, c.num_waypoints, 2), np.float32),
+    }
     for g in c.active_groups:
         feeds[f"{g.name}_tokens"] = rng.normal(size=(1, g.size, c.d_model)).astype(np.float32)
         feeds[f"{g.name}_mask"] = np.ones((1, g.size), bool)
@@ -142,9 +144,27 @@ def main() -> int:
     env = {**os.environ, "OMP_NUM_THREADS": str(args.threads)}
     results = {}
     port = 8123
-    ours = subprocess.Popen([sys.executable, "-m", "vadv2.service.cli", "--model-dir", args.model_dir, "--port", str(port),
-                             "--threads", str(args.threads), "--log-level", "warning", "--max-queue-size", "1000"],
-                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)  # fmt: skip
+    ours = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "vadv2.service.cli",
+            "--model-dir",
+            args.model_dir,
+            "--port",
+            str(port),
+            "--threads",
+            str(args.threads),
+            "--log-level",
+            "warning",
+            "--max-queue-size",
+            "1000",
+        ],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     url = f"http://127.0.0.1:{port}"
     try:
         wait_ready(url, ours, "/readyz")
@@ -160,15 +180,30 @@ def main() -> int:
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     app_file = Path(args.out).resolve().parent / "vadv2_naive_torch_app.py"
     app_file.write_text(NAIVE_APP)
-    naive = subprocess.Popen([sys.executable, "-m", "uvicorn", "--app-dir", str(app_file.parent), f"{app_file.stem}:app",
-                              "--port", str(port + 1), "--log-level", "warning"],
-                             env={**env, "THREADS": str(args.threads), "CHECKPOINT": args.checkpoint},
-                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)  # fmt: skip
+    naive = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "uvicorn",
+            "--app-dir",
+            str(app_file.parent),
+            f"{app_file.stem}:app",
+            "--port",
+            str(port + 1),
+            "--log-level",
+            "warning",
+        ],
+        env={**env, "THREADS": str(args.threads), "CHECKPOINT": args.checkpoint},
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     nurl = f"http://127.0.0.1:{port + 1}"
     try:
         wait_ready(nurl, naive, "/model")
-        results["naive FastAPI + PyTorch eager"] = load_server(nurl, make_payloads(info, "json", None), args.duration, rates,
-                                                               args.concurrency)  # fmt: skip
+        results["naive FastAPI + PyTorch eager"] = load_server(
+            nurl, make_payloads(info, "json", None), args.duration, rates, args.concurrency
+        )
     finally:
         naive.terminate()
         naive.wait()
@@ -184,8 +219,10 @@ def main() -> int:
         for rate in rates:
             cell = r.get(f"open_{rate:.1f}", {})
             b = limit[f"open_{rate:.1f}"]
-            cells.append(f"{cell.get('p50_ms', float('nan')):7.1f}/{cell.get('p99_ms', float('nan')):7.1f} ms "
-                         f"({cell.get('p50_ms', float('nan')) / b['p50_ms']:.2f}/{cell.get('p99_ms', float('nan')) / b['p99_ms']:.2f})")  # fmt: skip
+            cells.append(
+                f"{cell.get('p50_ms', float('nan')):7.1f}/{cell.get('p99_ms', float('nan')):7.1f} ms "
+                f"({cell.get('p50_ms', float('nan')) / b['p50_ms']:.2f}/{cell.get('p99_ms', float('nan')) / b['p99_ms']:.2f})"
+            )
         print(
             f"{name:<32} {r['saturation_rps']:>10.1f} {r['saturation_rps'] / limit['saturation_rps']:>7.2f}   "
             + "   ".join(cells)

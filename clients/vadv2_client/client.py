@@ -21,37 +21,9 @@ import httpx
 import numpy as np
 
 from .codec import to_base64, write_safetensors
+from .errors import OverloadedError, ServerError, raise_for
 
 SAFETENSORS = "application/x-safetensors"
-
-
-class PlannerError(Exception):
-    """Base class; `status`, `type`, `field` and `request_id` come from the server's envelope."""
-
-    def __init__(self, message: str, status: int | None = None, type_: str | None = None, field: str | None = None,
-                 request_id: str | None = None):  # fmt: skip
-        super().__init__(message)
-        self.status, self.type, self.field, self.request_id = status, type_, field, request_id
-
-
-class ValidationError(PlannerError):
-    """422 / 400 / 413 / 415: the request is wrong; retrying will not help."""
-
-
-class OverloadedError(PlannerError):
-    """429 / 503 after every retry: the server is full or not ready."""
-
-    def __init__(self, *args, retry_after: float | None = None, **kw):
-        super().__init__(*args, **kw)
-        self.retry_after = retry_after
-
-
-class DeadlineExceededError(PlannerError):
-    """504: the request's deadline passed before the server ran it."""
-
-
-class ServerError(PlannerError):
-    """5xx: a server fault; quote `request_id` when reporting it."""
 
 
 @dataclass(frozen=True)
@@ -98,43 +70,20 @@ class Plan:
             trajectories=np.array([[[w["x"], w["y"]] for w in t["waypoints"]] for t in ranked], np.float32),
             times=np.array([w["t"] for w in ranked[0]["waypoints"]], np.float32),
             probabilities=np.array([t["probability"] for t in ranked], np.float32),
-            sources=[t["source"] for t in ranked], indices=np.array([t["index"] for t in ranked]),
-            confidence=Confidence(**body["confidence"]), decision=body["decision"]["planner"],
-            threshold=body["decision"]["threshold"], reason=body["decision"]["reason"], model=body["model"], timings=body["timings"],
-            distribution=None if body.get("distribution") is None else np.asarray(body["distribution"], np.float32),
-            rule_filter=body.get("rule_filter"), raw=body,
-        )  # fmt: skip
-
-
-def _raise_for(response: httpx.Response) -> None:
-    if response.status_code < 400:
-        return
-    try:
-        err = response.json()["error"]
-    except (ValueError, KeyError, TypeError):
-        err = {"message": response.text[:500], "type": None}
-    kw = dict(
-        status=response.status_code,
-        type_=err.get("type"),
-        field=err.get("field"),
-        request_id=err.get("request_id"),
-    )
-    msg = f"{response.status_code} {err.get('type')}: {err.get('message')}"
-    if response.status_code in (429, 503):
-        raise OverloadedError(msg, retry_after=_retry_after(response), **kw)
-    if response.status_code == 504:
-        raise DeadlineExceededError(msg, **kw)
-    if response.status_code >= 500:
-        raise ServerError(msg, **kw)
-    raise ValidationError(msg, **kw)
-
-
-def _retry_after(response: httpx.Response) -> float | None:
-    value = response.headers.get("retry-after")
-    try:
-        return float(value) if value is not None else None
-    except ValueError:
-        return None
+            sources=[t["source"] for t in ranked],
+            indices=np.array([t["index"] for t in ranked]),
+            confidence=Confidence(**body["confidence"]),
+            decision=body["decision"]["planner"],
+            threshold=body["decision"]["threshold"],
+            reason=body["decision"]["reason"],
+            model=body["model"],
+            timings=body["timings"],
+            distribution=None
+            if body.get("distribution") is None
+            else np.asarray(body["distribution"], np.float32),
+            rule_filter=body.get("rule_filter"),
+            raw=body,
+        )
 
 
 def _image_payload(images: Any) -> Any:
@@ -155,14 +104,29 @@ class _Call:
 
 
 def build_plan_body(
-    *, scene: Mapping[str, np.ndarray | tuple[np.ndarray, np.ndarray]] | None = None, images: Any = None,
-    navi: str | int = "follow_lane", ego_state: Mapping[str, float] | Sequence[float], candidates: np.ndarray | None = None,
-    top_k: int = 5, return_distribution: bool = False, confidence_threshold: float | None = None,
-    deadline_ms: float | None = None, request_id: str | None = None, rule_filter: bool = False, binary: bool = True,
-) -> _Call:  # fmt: skip
+    *,
+    scene: Mapping[str, np.ndarray | tuple[np.ndarray, np.ndarray]] | None = None,
+    images: Any = None,
+    navi: str | int = "follow_lane",
+    ego_state: Mapping[str, float] | Sequence[float],
+    candidates: np.ndarray | None = None,
+    top_k: int = 5,
+    return_distribution: bool = False,
+    confidence_threshold: float | None = None,
+    deadline_ms: float | None = None,
+    request_id: str | None = None,
+    rule_filter: bool = False,
+    binary: bool = True,
+) -> _Call:
     """The /plan body for an encoded scene (group -> tokens (M, D) or (tokens, mask)) or images."""
-    options = {"top_k": top_k, "return_distribution": return_distribution, "confidence_threshold": confidence_threshold,
-               "deadline_ms": deadline_ms, "request_id": request_id, "rule_filter": rule_filter or None}  # fmt: skip
+    options = {
+        "top_k": top_k,
+        "return_distribution": return_distribution,
+        "confidence_threshold": confidence_threshold,
+        "deadline_ms": deadline_ms,
+        "request_id": request_id,
+        "rule_filter": rule_filter or None,
+    }
     options = {k: v for k, v in options.items() if v is not None}
     arrays: dict[str, np.ndarray] = {}
     for name, value in (scene or {}).items():
@@ -183,12 +147,20 @@ def build_plan_body(
             dict(ego_state) if isinstance(ego_state, Mapping) else [float(v) for v in ego_state]
         )
         return _Call(write_safetensors(arrays, meta), {"content-type": SAFETENSORS})
-    body: dict[str, Any] = {**options, "navi": navi,
-                            "ego_state": dict(ego_state) if isinstance(ego_state, Mapping) else [float(v) for v in ego_state]}  # fmt: skip
+    body: dict[str, Any] = {
+        **options,
+        "navi": navi,
+        "ego_state": dict(ego_state) if isinstance(ego_state, Mapping) else [float(v) for v in ego_state],
+    }
     groups = {k[: -len("_tokens")] for k in arrays if k.endswith("_tokens")}
     if groups:
-        body["scene"] = {g: {"tokens": to_base64(arrays[f"{g}_tokens"]),
-                             **({"mask": to_base64(arrays[f"{g}_mask"])} if f"{g}_mask" in arrays else {})} for g in groups}  # fmt: skip
+        body["scene"] = {
+            g: {
+                "tokens": to_base64(arrays[f"{g}_tokens"]),
+                **({"mask": to_base64(arrays[f"{g}_mask"])} if f"{g}_mask" in arrays else {}),
+            }
+            for g in groups
+        }
     if "candidates" in arrays:
         body["candidates"] = to_base64(arrays["candidates"])
     if image_payload is not None:
@@ -230,8 +202,14 @@ class _Base:
 class PlannerClient(_Base):
     """Synchronous client. Use as a context manager, or call close()."""
 
-    def __init__(self, url: str = "http://127.0.0.1:8000", timeout: float = 10.0, retry: RetryPolicy | None = None,
-                 binary: bool = True, max_connections: int = 16):  # fmt: skip
+    def __init__(
+        self,
+        url: str = "http://127.0.0.1:8000",
+        timeout: float = 10.0,
+        retry: RetryPolicy | None = None,
+        binary: bool = True,
+        max_connections: int = 16,
+    ):
         super().__init__(url, timeout, retry, binary)
         self._http = httpx.Client(timeout=timeout, limits=httpx.Limits(max_connections=max_connections))
 
@@ -249,16 +227,26 @@ class PlannerClient(_Base):
     ) -> httpx.Response:
         for attempt in range(self.retry.attempts):
             try:
-                r = self._http.request(method, self.url + path, content=call.content if call else None,
-                                       headers=call.headers if call else None, params=params)  # fmt: skip
-                _raise_for(r)
+                r = self._http.request(
+                    method,
+                    self.url + path,
+                    content=call.content if call else None,
+                    headers=call.headers if call else None,
+                    params=params,
+                )
+                raise_for(r)
                 return r
             except (OverloadedError, httpx.TransportError) as exc:
                 time.sleep(self._backoff(attempt, exc))
         raise AssertionError("unreachable")
 
-    def plan(self, scene: Mapping[str, Any], ego_state: Mapping[str, float] | Sequence[float], navi: str | int = "follow_lane",
-             **options) -> Plan:  # fmt: skip
+    def plan(
+        self,
+        scene: Mapping[str, Any],
+        ego_state: Mapping[str, float] | Sequence[float],
+        navi: str | int = "follow_lane",
+        **options,
+    ) -> Plan:
         """Plan from an encoded scene: {group: tokens (M, D) float32 or (tokens, mask (M,) bool)}."""
         return Plan.from_response(
             self._send(
@@ -266,8 +254,13 @@ class PlannerClient(_Base):
             ).json()
         )
 
-    def plan_images(self, images: Any, ego_state: Mapping[str, float] | Sequence[float], navi: str | int = "follow_lane",
-                    **options) -> Plan:  # fmt: skip
+    def plan_images(
+        self,
+        images: Any,
+        ego_state: Mapping[str, float] | Sequence[float],
+        navi: str | int = "follow_lane",
+        **options,
+    ) -> Plan:
         """Plan from sensor frames: a (history, H, W) uint8 array, or PNG/JPEG paths or bytes, oldest first."""
         return Plan.from_response(
             self._send(
@@ -291,8 +284,14 @@ class PlannerClient(_Base):
 class AsyncPlannerClient(_Base):
     """asyncio client with the same methods as PlannerClient."""
 
-    def __init__(self, url: str = "http://127.0.0.1:8000", timeout: float = 10.0, retry: RetryPolicy | None = None,
-                 binary: bool = True, max_connections: int = 64):  # fmt: skip
+    def __init__(
+        self,
+        url: str = "http://127.0.0.1:8000",
+        timeout: float = 10.0,
+        retry: RetryPolicy | None = None,
+        binary: bool = True,
+        max_connections: int = 64,
+    ):
         super().__init__(url, timeout, retry, binary)
         self._http = httpx.AsyncClient(timeout=timeout, limits=httpx.Limits(max_connections=max_connections))
 
@@ -310,9 +309,14 @@ class AsyncPlannerClient(_Base):
     ) -> httpx.Response:
         for attempt in range(self.retry.attempts):
             try:
-                r = await self._http.request(method, self.url + path, content=call.content if call else None,
-                                             headers=call.headers if call else None, params=params)  # fmt: skip
-                _raise_for(r)
+                r = await self._http.request(
+                    method,
+                    self.url + path,
+                    content=call.content if call else None,
+                    headers=call.headers if call else None,
+                    params=params,
+                )
+                raise_for(r)
                 return r
             except (OverloadedError, httpx.TransportError) as exc:
                 await asyncio.sleep(self._backoff(attempt, exc))

@@ -9,10 +9,26 @@ import struct
 
 import numpy as np
 
-SAFETENSORS_TYPES = {np.dtype("<f4"): "F32", np.dtype("<f8"): "F64", np.dtype("<f2"): "F16", np.dtype("<i8"): "I64",
-                     np.dtype("<i4"): "I32", np.dtype("<i2"): "I16", np.dtype("i1"): "I8", np.dtype("u1"): "U8", np.dtype("?"): "BOOL"}  # fmt: skip
-JSON_TYPES = {np.dtype("<f4"): "float32", np.dtype("<f8"): "float64", np.dtype("<f2"): "float16", np.dtype("<i8"): "int64",
-              np.dtype("<i4"): "int32", np.dtype("u1"): "uint8", np.dtype("?"): "bool"}  # fmt: skip
+SAFETENSORS_TYPES = {
+    np.dtype("<f4"): "F32",
+    np.dtype("<f8"): "F64",
+    np.dtype("<f2"): "F16",
+    np.dtype("<i8"): "I64",
+    np.dtype("<i4"): "I32",
+    np.dtype("<i2"): "I16",
+    np.dtype("i1"): "I8",
+    np.dtype("u1"): "U8",
+    np.dtype("?"): "BOOL",
+}
+JSON_TYPES = {
+    np.dtype("<f4"): "float32",
+    np.dtype("<f8"): "float64",
+    np.dtype("<f2"): "float16",
+    np.dtype("<i8"): "int64",
+    np.dtype("<i4"): "int32",
+    np.dtype("u1"): "uint8",
+    np.dtype("?"): "bool",
+}
 
 
 def little_endian(arr: np.ndarray) -> np.ndarray:

@@ -2,7 +2,7 @@
 
     vadv2-loadtest --mode open --rate 20 --duration 30            # fixed arrival rate
     vadv2-loadtest --mode closed --concurrency 4 --duration 30    # fixed concurrency
-    vadv2-loadtest --mode open --sweep 5,10,20,40 --out sweep.json --plot sweep.png
+    vadv2-loadtest --mode open --sweep 5,10,20,40 --out runs/sweep.json --plot runs/sweep.png
 
 Open loop measures each request from its *scheduled* send time, so a slow server cannot hide its
 queueing by slowing the sender (no coordinated omission). Runs are bounded by --duration and
@@ -39,8 +39,11 @@ def make_payloads(info: dict, kind: str, data: str | None, count: int = 16, seed
         zip(info["ego_state_fields"], [22.0] + [0.0] * (len(info["ego_state_fields"]) - 1), strict=True)
     )
     if kind == "images":
-        frames = recorded_frames(data, info["image_shape"], count) if data else \
-            [rng.integers(0, 256, info["image_shape"], dtype=np.uint8) for _ in range(count)]  # fmt: skip
+        frames = (
+            recorded_frames(data, info["image_shape"], count)
+            if data
+            else [rng.integers(0, 256, info["image_shape"], dtype=np.uint8) for _ in range(count)]
+        )
         return [build_plan_body(images=f, ego_state=ego, binary=True) for f in frames]
     binary = kind == "binary"
     payloads = []
@@ -165,8 +168,15 @@ def summarize(results: list, wall: float, offered: float | None) -> dict:
             errors[k] = errors.get(k, 0) + 1
         if inst is not None:
             instances[inst] = instances.get(inst, 0) + 1
-    out = {"requests": len(results), "ok": int(len(lat)), "errors": errors, "wall_s": wall,
-           "throughput_rps": len(lat) / wall if wall > 0 else 0.0, "offered_rps": offered, "instances": instances}  # fmt: skip
+    out = {
+        "requests": len(results),
+        "ok": int(len(lat)),
+        "errors": errors,
+        "wall_s": wall,
+        "throughput_rps": len(lat) / wall if wall > 0 else 0.0,
+        "offered_rps": offered,
+        "instances": instances,
+    }
     if len(lat):
         out.update({f"p{p:g}_ms": float(np.percentile(lat, p)) for p in PERCENTILES})
         out["max_ms"] = float(lat.max())
@@ -198,8 +208,12 @@ def plot(points: list[dict], mode: str, path: str) -> None:
     x = [p["level"] for p in points]
     for q in ("p50", "p90", "p99", "p99.9"):
         ax.plot(x, [p.get(f"{q}_ms", np.nan) for p in points], "-o", label=q)
-    ax.set(xlabel="offered load (req/s)" if mode == "open" else "concurrency", ylabel="latency (ms)", yscale="log",
-           title="vadv2-serve latency vs load")  # fmt: skip
+    ax.set(
+        xlabel="offered load (req/s)" if mode == "open" else "concurrency",
+        ylabel="latency (ms)",
+        yscale="log",
+        title="vadv2-serve latency vs load",
+    )
     ax.legend()
     fig.tight_layout()
     fig.savefig(path)
@@ -257,8 +271,10 @@ def main(argv: list[str] | None = None) -> int:
         point = run_point(args, payloads, level)
         points.append(point)
         pct = " ".join(f"p{q:g}={point.get(f'p{q:g}_ms', float('nan')):.1f}" for q in PERCENTILES)
-        print(f"{args.mode} {level:g}: {point['throughput_rps']:.1f} req/s ok, {pct} max={point.get('max_ms', float('nan')):.1f} ms, "
-              f"errors {point['errors']}, instances {point['instances']}, server {json.dumps({k: round(v, 2) for k, v in point['server'].items()})}")  # fmt: skip
+        print(
+            f"{args.mode} {level:g}: {point['throughput_rps']:.1f} req/s ok, {pct} max={point.get('max_ms', float('nan')):.1f} ms, "
+            f"errors {point['errors']}, instances {point['instances']}, server {json.dumps({k: round(v, 2) for k, v in point['server'].items()})}"
+        )
     report = {
         "url": args.url,
         "mode": args.mode,
@@ -266,6 +282,9 @@ def main(argv: list[str] | None = None) -> int:
         "duration_s": args.duration,
         "points": points,
     }
+    for path in (args.out, args.plot):
+        if path:
+            Path(path).parent.mkdir(parents=True, exist_ok=True)
     if args.out:
         Path(args.out).write_text(json.dumps(report, indent=2))
     if args.plot:

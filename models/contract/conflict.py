@@ -71,9 +71,13 @@ def collides(
     ego_h = trajectory_headings(trajectories)  # (N, T)
     agent_h = np.arctan2(agent_boxes[:, 5], agent_boxes[:, 4])  # (A,)
     hit = boxes_overlap(
-        trajectories[n, t], ego_h[n, t], np.array([EGO_LENGTH, EGO_WIDTH]),
-        agent_pos[t, a], agent_h[a], agent_boxes[a, 2:4],
-    )  # fmt: skip
+        trajectories[n, t],
+        ego_h[n, t],
+        np.array([EGO_LENGTH, EGO_WIDTH]),
+        agent_pos[t, a],
+        agent_h[a],
+        agent_boxes[a, 2:4],
+    )
     out = np.zeros(len(trajectories), dtype=bool)
     out[n[hit]] = True
     return out

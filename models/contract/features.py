@@ -42,9 +42,12 @@ class FeatureSpec:
         """From a VADv2Config or its dict form (as stored in an export manifest)."""
         get = config.get if isinstance(config, Mapping) else lambda k: getattr(config, k)
         return cls(
-            int(get("image_history")), int(get("image_height")), int(get("image_width")),
-            tuple(get("navi_classes")), tuple(get("ego_state_fields")),
-        )  # fmt: skip
+            int(get("image_history")),
+            int(get("image_height")),
+            int(get("image_width")),
+            tuple(get("navi_classes")),
+            tuple(get("ego_state_fields")),
+        )
 
     @property
     def image_shape(self) -> tuple[int, int, int]:

@@ -88,9 +88,14 @@ ModelConfig = Annotated[
 ]
 # The files of an export: the three every export has, and the variants (planner_int8, *_optimized).
 FileKey = Literal[
-    "planner", "encoder", "vocabulary", "planner_int8", "planner_optimized", "encoder_optimized",
+    "planner",
+    "encoder",
+    "vocabulary",
+    "planner_int8",
+    "planner_optimized",
+    "encoder_optimized",
     "planner_int8_optimized",
-]  # fmt: skip
+]
 
 
 # A faster planner graph may be served only where it chooses like fp32 (issue targets, on

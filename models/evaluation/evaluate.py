@@ -131,8 +131,14 @@ def calibrate(args) -> int:
     report_path.write_text(json.dumps(report, indent=2) + "\n")
     if args.picture:
         reliability_diagram(Path(args.picture), before, after, temperature)
-    log.info("temperature %.3f: test top-1 ECE %.3f -> %.3f; wrote %s and %s", temperature, before["ece"], after["ece"],
-             args.out, report_path)  # fmt: skip
+    log.info(
+        "temperature %.3f: test top-1 ECE %.3f -> %.3f; wrote %s and %s",
+        temperature,
+        before["ece"],
+        after["ece"],
+        args.out,
+        report_path,
+    )
     return 0
 
 
@@ -148,8 +154,13 @@ def reliability_diagram(path: Path, before: dict, after: dict, temperature: floa
         conf = [b["confidence"] for b in cal["bins"]]
         acc = [b["accuracy"] for b in cal["bins"]]
         ax.plot(conf, acc, style, label=f"{name}: ECE {cal['ece']:.3f}")
-    ax.set(xlabel="top-1 probability", ylabel="top-1 accuracy (best-matching entry)", xlim=(0, 1), ylim=(0, 1),
-           title="VADv2 top-1 reliability, test split")  # fmt: skip
+    ax.set(
+        xlabel="top-1 probability",
+        ylabel="top-1 accuracy (best-matching entry)",
+        xlim=(0, 1),
+        ylim=(0, 1),
+        title="VADv2 top-1 reliability, test split",
+    )
     ax.legend(fontsize=8, loc="upper left")
     fig.tight_layout()
     fig.savefig(path)
@@ -182,9 +193,14 @@ def threshold_study(confidence: np.ndarray, top1: np.ndarray, gt: np.ndarray) ->
     for q in (0.0, 0.05, 0.1, 0.2, 0.3, 0.5):
         thr = float(np.quantile(confidence, q)) if q > 0 else 0.0
         low = confidence < thr
-        rows.append({"threshold": thr, "fallback_rate": float(low.mean()),
-                     "kept_endpoint_error_m": float(err[~low].mean()) if (~low).any() else None,
-                     "fallback_endpoint_error_m": float(err[low].mean()) if low.any() else None})  # fmt: skip
+        rows.append(
+            {
+                "threshold": thr,
+                "fallback_rate": float(low.mean()),
+                "kept_endpoint_error_m": float(err[~low].mean()) if (~low).any() else None,
+                "fallback_endpoint_error_m": float(err[low].mean()) if low.any() else None,
+            }
+        )
     return rows
 
 

@@ -30,11 +30,12 @@ from vadv2.contract.config import VADv2Config, tiny_config
 from vadv2.contract.features import FeatureSpec
 
 from .checkpoint import load_checkpoint, save_checkpoint
-from .data.dataset import BatchMaker, DemoSplit, compute_targets, data_folders, load_split
+from .data.dataset import BatchMaker, DemoSplit, data_folders, load_split
+from .labels import build_labels
 from .losses import sample_vocab_subset, vadv2_loss
 from .metrics import collision_at, l2_at
 from .model import VADv2
-from .vocabulary import build_vocabulary, discretization_error, load_vocabulary, save_vocabulary
+from .vocabulary import save_vocabulary
 
 log = logging.getLogger("vadv2.train")
 
@@ -45,9 +46,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         description="Train VADv2 (or the deterministic baseline) on vadv2-data demonstrations.",
     )
     p.add_argument(
-        "--data", default="data/demos",
+        "--data",
+        default="data/demos",
         help="vadv2-data folder, or several comma-separated (demonstrations + recovery rounds) (default data/demos)",
-    )  # fmt: skip
+    )
     p.add_argument("--out", default="runs/vadv2", help="run folder for checkpoints, vocabulary and logs")
     p.add_argument(
         "--planner",
@@ -67,9 +69,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         help="override the vocabulary entries scored per training batch (0: all)",
     )
     p.add_argument(
-        "--token-encoding", choices=["paper", "vad"],
+        "--token-encoding",
+        choices=["paper", "vad"],
         help="Eq. 2's frequency ladder: as printed in the paper, or as in the official VAD code (default: the config's)",
-    )  # fmt: skip
+    )
     p.add_argument("--epochs", type=int, default=8, help="passes over the training split (default 8)")
     p.add_argument(
         "--max-steps", type=int, default=0, help="stop after this many optimizer steps in all (0: no limit)"
@@ -118,48 +121,6 @@ def setup_distributed() -> tuple[int, int, torch.device]:
     if device.type == "cuda":
         torch.cuda.set_device(device)
     return rank, world, device
-
-
-def prepare_vocabulary(args, config: VADv2Config, train: DemoSplit, out: Path) -> np.ndarray:
-    """FTS vocabulary from the training demonstrations, with k-means' discretisation error
-    beside it (the paper's sampling table). Cached in the run folder."""
-    path = out / "vocabulary.npy"
-    if args.vocabulary:
-        vocab, _ = load_vocabulary(args.vocabulary)
-        if path.resolve() != Path(args.vocabulary).resolve():
-            save_vocabulary(path, vocab, config.dt, {"method": "reused", "source": str(args.vocabulary)})
-        return vocab
-    if path.exists():
-        return load_vocabulary(path)[0]
-    actions = train.arrays["trajectory"]
-    start = time.perf_counter()
-    vocab = build_vocabulary(actions, config.vocab_size, "fts", seed=args.seed)
-    fts_seconds = time.perf_counter() - start
-    kmeans = build_vocabulary(actions, config.vocab_size, "kmeans", seed=args.seed)
-    report = {
-        "fts": discretization_error(actions, vocab),
-        "kmeans": discretization_error(actions, kmeans),
-        "fts_seconds": fts_seconds,
-    }
-    save_vocabulary(
-        path, vocab, config.dt, {"method": "fts", "seed": args.seed, "source": args.data, "report": report}
-    )
-    log.info("vocabulary: FTS avg/max L2 %.3f/%.3f m, k-means %.3f/%.3f m", report["fts"]["avg_l2"], report["fts"]["max_l2"],
-             report["kmeans"]["avg_l2"], report["kmeans"]["max_l2"])  # fmt: skip
-    return vocab
-
-
-def prepare_targets(split: DemoSplit, vocab: np.ndarray, path: Path, workers: int) -> dict[str, np.ndarray]:
-    key = hashlib.sha256(vocab.tobytes() + split.arrays["trajectory"].tobytes()).hexdigest()[:16]
-    if path.exists():
-        with np.load(path) as cached:
-            if str(cached["key"]) == key:
-                return {k: cached[k] for k in ("target_index", "conflict_bits")}
-    start = time.perf_counter()
-    targets = compute_targets(split, vocab, workers)
-    np.savez(path, key=key, **targets)
-    log.info("conflict labels for %d samples in %.0f s -> %s", len(split), time.perf_counter() - start, path)
-    return targets
 
 
 def lr_at(step: int, total: int, args) -> float:
@@ -222,31 +183,19 @@ def build_config(args, out: Path) -> tuple[VADv2Config, VADv2 | None]:
             raise UsageError(
                 f"--init {args.init} fixes the config, vocabulary and planner ({init.config.planner}); drop {drop}"
             )
-        save_vocabulary(out / "vocabulary.npy", init.vocabulary.numpy(), init.config.dt,
-                        {"method": "reused", "source": str(args.init)})  # fmt: skip
+        save_vocabulary(
+            out / "vocabulary.npy",
+            init.vocabulary.numpy(),
+            init.config.dt,
+            {"method": "reused", "source": str(args.init)},
+        )
     config = init.config if init is not None else tiny_config() if args.tiny else VADv2Config()
     overrides = {
-        "vocab_size": args.vocab_size, "train_vocab_subset": args.train_vocab_subset, "token_encoding": args.token_encoding,
-    }  # fmt: skip
+        "vocab_size": args.vocab_size,
+        "train_vocab_subset": args.train_vocab_subset,
+        "token_encoding": args.token_encoding,
+    }
     return config.replace(planner=args.planner, **{k: v for k, v in overrides.items() if v is not None}), init
-
-
-def build_labels(
-    args, config: VADv2Config, train: DemoSplit, val: DemoSplit, out: Path, rank: int, world: int
-):
-    """(vocabulary, train targets, val targets). Rank 0 builds the vocabulary and labels; the
-    others wait and read the cached files."""
-    if rank == 0:
-        vocab = prepare_vocabulary(args, config, train, out)
-        train_targets = prepare_targets(train, vocab, out / "targets-train.npz", workers=os.cpu_count() or 1)
-        val_targets = prepare_targets(val, vocab, out / "targets-val.npz", workers=os.cpu_count() or 1)
-    if world > 1:
-        dist.barrier()
-    if rank != 0:
-        vocab = load_vocabulary(out / "vocabulary.npy")[0]
-        train_targets = prepare_targets(train, vocab, out / "targets-train.npz", 1)
-        val_targets = prepare_targets(val, vocab, out / "targets-val.npz", 1)
-    return vocab, train_targets, val_targets
 
 
 def train_step(args, config, ddp, model, optimizer, batch, generator, step: int, total_steps: int, device):
@@ -257,8 +206,15 @@ def train_step(args, config, ddp, model, optimizer, batch, generator, step: int,
     vocab_index = None if vocab_index is None else vocab_index.to(device)
     with autocast(args, device):
         out_, pred = ddp(batch["images"], batch["navi"], batch["ego_state"], vocab_index)
-    parts = vadv2_loss(config, out_.float(), {k: v.float() for k, v in pred.items()}, batch, local.to(device),
-                       vocab_index, correction)  # fmt: skip
+    parts = vadv2_loss(
+        config,
+        out_.float(),
+        {k: v.float() for k, v in pred.items()},
+        batch,
+        local.to(device),
+        vocab_index,
+        correction,
+    )
     for g in optimizer.param_groups:
         g["lr"] = lr_at(step, total_steps, args)
     optimizer.zero_grad(set_to_none=True)
@@ -288,8 +244,16 @@ def save_epoch(
     if metrics["val_total"] < best:
         best = metrics["val_total"]
         save_checkpoint(out / "best.pt", model, provenance)
-    torch.save({"optimizer": optimizer.state_dict(), "epoch": metrics["epoch"], "step": metrics["step"], "best": best,
-                "history": json.dumps(history)}, out / "resume.pt")  # fmt: skip
+    torch.save(
+        {
+            "optimizer": optimizer.state_dict(),
+            "epoch": metrics["epoch"],
+            "step": metrics["step"],
+            "best": best,
+            "history": json.dumps(history),
+        },
+        out / "resume.pt",
+    )
     return best
 
 
@@ -306,8 +270,10 @@ def main(argv: list[str] | None = None) -> int:
         train, val = load_split(args.data, "train"), load_split(args.data, "val")
         config, init = build_config(args, out)
         if train.frames.shape[1:] != (config.image_height, config.image_width):
-            raise UsageError(f"data frames are {train.frames.shape[1:]}, the config expects "
-                             f"{(config.image_height, config.image_width)} (use --tiny for data made with vadv2-data --tiny)")  # fmt: skip
+            raise UsageError(
+                f"data frames are {train.frames.shape[1:]}, the config expects "
+                f"{(config.image_height, config.image_width)} (use --tiny for data made with vadv2-data --tiny)"
+            )
     except (FileNotFoundError, ValueError) as exc:  # UsageError, or a data folder that is not one
         print(f"vadv2-train: error: {exc}", file=sys.stderr)  # noqa: T201
         return 2
@@ -340,8 +306,14 @@ def main(argv: list[str] | None = None) -> int:
     make_val = BatchMaker(val, val_targets, spec, config.vocab_size)
     val_index = np.random.default_rng(0).permutation(len(val))[: args.val_samples]
     generator = torch.Generator().manual_seed(args.seed + 1000 * rank)
-    log.info("%d train / %d val samples, %d params, %d steps per epoch x %d processes",
-             len(train), len(val), sum(p.numel() for p in model.parameters()), steps_per_epoch, world)  # fmt: skip
+    log.info(
+        "%d train / %d val samples, %d params, %d steps per epoch x %d processes",
+        len(train),
+        len(val),
+        sum(p.numel() for p in model.parameters()),
+        steps_per_epoch,
+        world,
+    )
     for epoch in range(start_epoch, args.epochs):
         if step >= total_steps:
             break
@@ -365,8 +337,12 @@ def main(argv: list[str] | None = None) -> int:
             bar.set_postfix({k: f"{v:.3f}" for k, v in running.items()})
         if rank == 0:
             metrics = validate(model, make_val, val, val_index, args, device)
-            metrics.update(epoch=epoch, step=step, train_seconds=time.perf_counter() - t0,
-                           **{f"train_{k}": v for k, v in running.items()})  # fmt: skip
+            metrics.update(
+                epoch=epoch,
+                step=step,
+                train_seconds=time.perf_counter() - t0,
+                **{f"train_{k}": v for k, v in running.items()},
+            )
             history.append(metrics)
             log.info("epoch %d: %s", epoch, json.dumps({k: round(v, 4) for k, v in metrics.items()}))
             best = save_epoch(args, out, model, optimizer, metrics, history, best, world)

@@ -7,8 +7,27 @@ from vadv2_client.loadtest import main as loadtest
 
 def test_open_and_closed_loop_reports(live_server, tiny_data, tmp_path):
     out = tmp_path / "open.json"
-    assert loadtest(["--url", live_server.url, "--mode", "open", "--sweep", "5,20", "--duration", "2", "--payload", "binary",
-                     "--out", str(out), "--plot", str(tmp_path / "open.png")]) == 0  # fmt: skip
+    assert (
+        loadtest(
+            [
+                "--url",
+                live_server.url,
+                "--mode",
+                "open",
+                "--sweep",
+                "5,20",
+                "--duration",
+                "2",
+                "--payload",
+                "binary",
+                "--out",
+                str(out),
+                "--plot",
+                str(tmp_path / "open.png"),
+            ]
+        )
+        == 0
+    )
     report = json.loads(out.read_text())
     assert [p["level"] for p in report["points"]] == [5.0, 20.0]
     for point in report["points"]:
@@ -17,8 +36,29 @@ def test_open_and_closed_loop_reports(live_server, tiny_data, tmp_path):
         assert point["server"]["inference_planner_mean_ms"] > 0 and "queue_wait_mean_ms" in point["server"]
     assert (tmp_path / "open.png").stat().st_size > 1000
     closed = tmp_path / "closed.json"
-    assert loadtest(["--url", live_server.url, "--mode", "closed", "--concurrency", "3", "--duration", "2", "--max-requests", "30",
-                     "--payload", "images", "--data", str(tiny_data), "--out", str(closed)]) == 0  # fmt: skip
+    assert (
+        loadtest(
+            [
+                "--url",
+                live_server.url,
+                "--mode",
+                "closed",
+                "--concurrency",
+                "3",
+                "--duration",
+                "2",
+                "--max-requests",
+                "30",
+                "--payload",
+                "images",
+                "--data",
+                str(tiny_data),
+                "--out",
+                str(closed),
+            ]
+        )
+        == 0
+    )
     point = json.loads(closed.read_text())["points"][0]
     assert 0 < point["requests"] <= 30 and point["errors"] == {}
 

@@ -96,8 +96,12 @@ def test_async_client_and_retries_on_overload(tiny_model_dir):
     try:
 
         async def run():
-            async with AsyncPlannerClient(server.url, retry=RetryPolicy(attempts=1)) as no_retry, \
-                    AsyncPlannerClient(server.url, retry=RetryPolicy(attempts=30, base_delay_s=0.02, max_delay_s=0.2)) as patient:  # fmt: skip
+            async with (
+                AsyncPlannerClient(server.url, retry=RetryPolicy(attempts=1)) as no_retry,
+                AsyncPlannerClient(
+                    server.url, retry=RetryPolicy(attempts=30, base_delay_s=0.02, max_delay_s=0.2)
+                ) as patient,
+            ):
                 info = await no_retry.model_info()
                 heavy = dict(candidates=np.zeros((200, 6, 2), np.float32))
                 s = scene(info)

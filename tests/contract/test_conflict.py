@@ -49,7 +49,14 @@ def test_perceived_conflicts_use_confident_predictions_and_their_likely_motion()
     assert flags.tolist() == [True, False, True]  # blocked lane; free left lane; off the road
     # The ground-truth labeller agrees when given the same scene as truth.
     truth = conflict_labels(
-        trajs, perception["agent_boxes"][:1], stopped[None].astype(np.float32), np.ones((1, 6), bool),
-        np.ones(1, bool), perception["map_points"][:2], np.zeros(2, np.int64), np.ones(2, bool), MAP_AHEAD,
-    )  # fmt: skip
+        trajs,
+        perception["agent_boxes"][:1],
+        stopped[None].astype(np.float32),
+        np.ones((1, 6), bool),
+        np.ones(1, bool),
+        perception["map_points"][:2],
+        np.zeros(2, np.int64),
+        np.ones(2, bool),
+        MAP_AHEAD,
+    )
     assert truth.tolist() == flags.tolist()

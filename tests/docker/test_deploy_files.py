@@ -38,9 +38,10 @@ def test_base_images_are_build_arguments_defaulting_to_the_public_ones():
 
 def test_dockerignore_keeps_the_venv_out_but_not_what_the_images_copy():
     ignored = {
-        line.strip() for line in (DOCKER / "Dockerfile.dockerignore").read_text().splitlines()
+        line.strip()
+        for line in (DOCKER / "Dockerfile.dockerignore").read_text().splitlines()
         if line.strip() and not line.startswith("#")
-    }  # fmt: skip
+    }
     assert {".venv", "data", "runs"} <= ignored
     copied = set()
     for src in re.findall(r"^COPY (\S+(?: \S+)*) \S+$", (DOCKER / "Dockerfile").read_text(), flags=re.M):
@@ -58,8 +59,13 @@ def test_image_script_skips_with_one_line_where_podman_is_missing(tmp_path):
     for tool in ("dirname", "python3"):
         if found := shutil.which(tool):
             (bin_dir / tool).symlink_to(found)
-    out = subprocess.run([shutil.which("bash"), str(script)], capture_output=True, text=True, timeout=30,
-                         env={"PATH": str(bin_dir), "VADV2_TEST_WORK": str(tmp_path / "work")})  # fmt: skip
+    out = subprocess.run(
+        [shutil.which("bash"), str(script)],
+        capture_output=True,
+        text=True,
+        timeout=30,
+        env={"PATH": str(bin_dir), "VADV2_TEST_WORK": str(tmp_path / "work")},
+    )
     assert out.returncode == 0, out.stderr
     assert out.stdout.splitlines() == [
         "test-image: skipped: podman is not installed (apt-get install podman runc mmdebstrap prometheus)"
@@ -163,7 +169,12 @@ def test_rayservice_runs_our_serve_application_from_the_ray_image():
     assert doc["spec"]["rayClusterConfig"]["rayVersion"] in version  # one Ray version everywhere
     assert f"rayproject/ray:{doc['spec']['rayClusterConfig']['rayVersion']}" in text
     assert '".[ray]"' in ray_stage
-    images = {c["image"] for group in [doc["spec"]["rayClusterConfig"]["headGroupSpec"],
-                                       *doc["spec"]["rayClusterConfig"]["workerGroupSpecs"]]
-              for c in group["template"]["spec"]["containers"]}  # fmt: skip
+    images = {
+        c["image"]
+        for group in [
+            doc["spec"]["rayClusterConfig"]["headGroupSpec"],
+            *doc["spec"]["rayClusterConfig"]["workerGroupSpecs"],
+        ]
+        for c in group["template"]["spec"]["containers"]
+    }
     assert images == {"vadv2-serve-ray:latest"}

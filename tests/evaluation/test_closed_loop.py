@@ -58,8 +58,11 @@ def test_controller_tracks_a_replanned_lane_change_and_the_plan_speed():
 
 def test_handing_back_to_the_rule_based_planner_keeps_the_current_lane():
     env, ego = _ego_on_empty_road(25.0)
-    ego.follow(control.plan_to_world(np.array([[12.0 * k, 1.0 * k] for k in range(1, 7)], np.float32),
-                                ego.position, ego.heading, 0.5))  # fmt: skip
+    ego.follow(
+        control.plan_to_world(
+            np.array([[12.0 * k, 1.0 * k] for k in range(1, 7)], np.float32), ego.position, ego.heading, 0.5
+        )
+    )
     for _ in range(8):
         env.unwrapped.enable_auto_render = False
         env.step(None)
@@ -72,11 +75,33 @@ def test_closed_loop_smoke_with_the_tiny_model(tiny_model_dir, tiny_checkpoint, 
     monkeypatch.setenv("VADV2_THRESHOLD_MAX", "1.0")  # the in-process pipeline reads the service's settings
     out = tmp_path / "cl.json"
     gif = tmp_path / "cl.gif"
-    rc = evaluate([
-        "closed-loop", "--model-dir", str(tiny_model_dir), "--baseline", str(tiny_checkpoint), "--episodes", "2",
-        "--duration", "4", "--workers", "1", "--threshold", "1.0", "--thresholds", "0.0", "--env", "highway-2lane,merge",
-        "--out", str(out), "--gif", str(gif), "--gif-policy", "vadv2-filter",
-    ])  # fmt: skip
+    rc = evaluate(
+        [
+            "closed-loop",
+            "--model-dir",
+            str(tiny_model_dir),
+            "--baseline",
+            str(tiny_checkpoint),
+            "--episodes",
+            "2",
+            "--duration",
+            "4",
+            "--workers",
+            "1",
+            "--threshold",
+            "1.0",
+            "--thresholds",
+            "0.0",
+            "--env",
+            "highway-2lane,merge",
+            "--out",
+            str(out),
+            "--gif",
+            str(gif),
+            "--gif-policy",
+            "vadv2-filter",
+        ]
+    )
     assert rc == 0
     report = json.loads(out.read_text())
     pols = report["policies"]
@@ -111,8 +136,23 @@ def test_closed_loop_smoke_with_the_tiny_model(tiny_model_dir, tiny_checkpoint, 
 
 def test_closed_loop_through_the_real_service(live_server, tmp_path):
     out = tmp_path / "cl.json"
-    rc = evaluate(["closed-loop", "--url", live_server.url, "--policies", "vadv2-filter", "--episodes", "1",
-                   "--duration", "3", "--workers", "1", "--out", str(out)])  # fmt: skip
+    rc = evaluate(
+        [
+            "closed-loop",
+            "--url",
+            live_server.url,
+            "--policies",
+            "vadv2-filter",
+            "--episodes",
+            "1",
+            "--duration",
+            "3",
+            "--workers",
+            "1",
+            "--out",
+            str(out),
+        ]
+    )
     assert rc == 0
     episodes = json.loads(out.with_suffix(".episodes.json").read_text())
     episode = next(e for e in episodes if e["policy"] == "vadv2-filter")
@@ -170,8 +210,11 @@ def test_oracle_recovers_from_an_offset_start():
 def test_leaving_the_road_counts_one_excursion_as_a_plain_int():
     env, ego = _ego_on_empty_road(25.0)
     # A plan that swerves 15 m to the right (world +y) leaves the 3-lane road.
-    ego.follow(control.plan_to_world(np.array([[12.0 * k, -3.0 * k] for k in range(1, 7)], np.float32),
-                                     ego.position, ego.heading, 0.5))  # fmt: skip
+    ego.follow(
+        control.plan_to_world(
+            np.array([[12.0 * k, -3.0 * k] for k in range(1, 7)], np.float32), ego.position, ego.heading, 0.5
+        )
+    )
     for _ in range(8):
         env.unwrapped.enable_auto_render = False
         env.step(None)
@@ -201,11 +244,27 @@ def test_sigterm_stops_a_closed_loop_run(tiny_model_dir, tmp_path, workers):
     import time
 
     proc = subprocess.Popen(
-        [sys.executable, "-m", "vadv2.evaluation.evaluate", "closed-loop", "--model-dir", str(tiny_model_dir),
-         "--policies", "vadv2", "--episodes", "40", "--duration", "20", "--workers", workers,
-         "--out", str(tmp_path / "cl.json")],
-        stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "vadv2.evaluation.evaluate",
+            "closed-loop",
+            "--model-dir",
+            str(tiny_model_dir),
+            "--policies",
+            "vadv2",
+            "--episodes",
+            "40",
+            "--duration",
+            "20",
+            "--workers",
+            workers,
+            "--out",
+            str(tmp_path / "cl.json"),
+        ],
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     for line in proc.stderr:  # wait until episodes are running
         if "[1/" in line:
             break

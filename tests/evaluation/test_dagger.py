@@ -11,9 +11,31 @@ def test_a_dagger_round_adds_oracle_labelled_samples_from_visited_states(tiny_da
     """The tiny learned planner drives; every state it visits is labelled by the oracle; the round
     aggregates with the demonstrations through --data a,b."""
     out = tmp_path / "dagger"
-    rc = generate(["--out", str(out), "--tiny", "--driver", "vadv2", "--planner-dir", str(tiny_model_dir),
-                   "--train-episodes", "1", "--val-episodes", "0", "--test-episodes", "0", "--duration", "6",
-                   "--seed-offset", "500000", "--scenes", "highway-2lane", "--workers", "1"])  # fmt: skip
+    rc = generate(
+        [
+            "--out",
+            str(out),
+            "--tiny",
+            "--driver",
+            "vadv2",
+            "--planner-dir",
+            str(tiny_model_dir),
+            "--train-episodes",
+            "1",
+            "--val-episodes",
+            "0",
+            "--test-episodes",
+            "0",
+            "--duration",
+            "6",
+            "--seed-offset",
+            "500000",
+            "--scenes",
+            "highway-2lane",
+            "--workers",
+            "1",
+        ]
+    )
     assert rc == 0
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["driver"] == "vadv2" and manifest["seed_offset"] == 500000
@@ -37,8 +59,27 @@ def test_a_dagger_round_adds_oracle_labelled_samples_from_visited_states(tiny_da
 
 def test_dart_labels_every_visited_state(tmp_path):
     out = tmp_path / "dart"
-    rc = generate(["--out", str(out), "--tiny", "--driver", "dart", "--train-episodes", "1", "--val-episodes", "0",
-                   "--test-episodes", "0", "--duration", "8", "--scenes", "highway-3lane", "--workers", "1"])  # fmt: skip
+    rc = generate(
+        [
+            "--out",
+            str(out),
+            "--tiny",
+            "--driver",
+            "dart",
+            "--train-episodes",
+            "1",
+            "--val-episodes",
+            "0",
+            "--test-episodes",
+            "0",
+            "--duration",
+            "8",
+            "--scenes",
+            "highway-3lane",
+            "--workers",
+            "1",
+        ]
+    )
     assert rc == 0
     split = load_split(out, "train")
     # 8 s at 2 Hz after a 1-step history: states are labelled at consecutive steps until the episode

@@ -95,8 +95,11 @@ def test_dynamic_batch_and_token_counts(exported, tiny):
     sess = ort.InferenceSession(str(exported / "planner.onnx"), providers=["CPUExecutionProvider"])
     rng = np.random.default_rng(0)
     for b, m, k in [(1, 3, 0), (5, 11, 4)]:
-        feeds = {"navi": np.eye(len(tiny.navi_classes), dtype=np.float32)[[0] * b], "ego_state": rng.normal(size=(b, 5)).astype(np.float32),
-                 "candidates": rng.normal(size=(b, k, tiny.num_waypoints, 2)).astype(np.float32)}  # fmt: skip
+        feeds = {
+            "navi": np.eye(len(tiny.navi_classes), dtype=np.float32)[[0] * b],
+            "ego_state": rng.normal(size=(b, 5)).astype(np.float32),
+            "candidates": rng.normal(size=(b, k, tiny.num_waypoints, 2)).astype(np.float32),
+        }
         for g in tiny.active_groups:
             feeds[f"{g.name}_tokens"] = rng.normal(size=(b, m, tiny.d_model)).astype(np.float32)
             feeds[f"{g.name}_mask"] = np.ones((b, m), bool)
@@ -109,8 +112,11 @@ def test_candidate_equal_to_vocabulary_entry_scores_the_same(exported, tiny):
     sess = ort.InferenceSession(str(exported / "planner.onnx"), providers=["CPUExecutionProvider"])
     vocab = np.load(exported / "vocabulary.npy")
     rng = np.random.default_rng(1)
-    feeds = {"navi": np.eye(len(tiny.navi_classes), dtype=np.float32)[[0, 1]], "ego_state": rng.normal(size=(2, 5)).astype(np.float32),
-             "candidates": np.stack([vocab[[3, 10]], vocab[[7, 7]]])}  # fmt: skip
+    feeds = {
+        "navi": np.eye(len(tiny.navi_classes), dtype=np.float32)[[0, 1]],
+        "ego_state": rng.normal(size=(2, 5)).astype(np.float32),
+        "candidates": np.stack([vocab[[3, 10]], vocab[[7, 7]]]),
+    }
     for g in tiny.active_groups:
         feeds[f"{g.name}_tokens"] = rng.normal(size=(2, 6, tiny.d_model)).astype(np.float32)
         feeds[f"{g.name}_mask"] = np.ones((2, 6), bool)

@@ -31,8 +31,20 @@ def test_folding_divides_the_logits_and_keeps_the_ranking(tiny_model, tiny):
 
 def test_calibrate_cli_writes_a_calibrated_checkpoint_and_report(tiny_checkpoint, tiny_data, tmp_path):
     out, report, picture = tmp_path / "cal.pt", tmp_path / "cal.json", tmp_path / "rel.png"
-    rc = evaluate(["calibrate", str(tiny_checkpoint), "--data", str(tiny_data), "--out", str(out),
-                   "--report", str(report), "--picture", str(picture)])  # fmt: skip
+    rc = evaluate(
+        [
+            "calibrate",
+            str(tiny_checkpoint),
+            "--data",
+            str(tiny_data),
+            "--out",
+            str(out),
+            "--report",
+            str(report),
+            "--picture",
+            str(picture),
+        ]
+    )
     assert rc == 0
     r = json.loads(report.read_text())
     t = r["temperature"]

@@ -38,8 +38,25 @@ def test_splits_use_disjoint_seeds(tiny_data):
 def test_generation_is_deterministic(tiny_data, tmp_path):
     from vadv2.models.data.generate import main as generate
 
-    generate(["--out", str(tmp_path), "--tiny", "--train-episodes", "1", "--val-episodes", "0", "--test-episodes", "0",
-              "--duration", "15", "--workers", "1", "--scenes", "highway-2lane,merge"])  # fmt: skip
+    generate(
+        [
+            "--out",
+            str(tmp_path),
+            "--tiny",
+            "--train-episodes",
+            "1",
+            "--val-episodes",
+            "0",
+            "--test-episodes",
+            "0",
+            "--duration",
+            "15",
+            "--workers",
+            "1",
+            "--scenes",
+            "highway-2lane,merge",
+        ]
+    )
     again = np.load(tmp_path / "train-00000.npz")
     first = np.load(tiny_data / "train-00000.npz")
     n = len(again["frame_index"])

@@ -49,8 +49,22 @@ def test_init_fine_tunes_from_a_checkpoint(tiny_data, tiny_run, tmp_path):
     from vadv2.models.train import main as train
 
     start, _ = load_checkpoint(tiny_run / "last.pt")
-    args = ["--data", str(tiny_data), "--out", str(tmp_path), "--init", str(tiny_run / "last.pt"),
-            "--epochs", "1", "--max-steps", "2", "--batch-size", "16", "--val-samples", "16"]  # fmt: skip
+    args = [
+        "--data",
+        str(tiny_data),
+        "--out",
+        str(tmp_path),
+        "--init",
+        str(tiny_run / "last.pt"),
+        "--epochs",
+        "1",
+        "--max-steps",
+        "2",
+        "--batch-size",
+        "16",
+        "--val-samples",
+        "16",
+    ]
     assert train(args) == 0
     tuned, provenance = load_checkpoint(tmp_path / "last.pt")
     assert tuned.config == start.config and torch.equal(tuned.vocabulary, start.vocabulary)
@@ -65,9 +79,30 @@ def test_init_fine_tunes_from_a_checkpoint(tiny_data, tiny_run, tmp_path):
 
 def test_torchrun_ddp_two_processes(tiny_data, tmp_path):
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29531", "-m", "vadv2.models.train",
-           "--data", str(tiny_data), "--out", str(tmp_path), "--tiny", "--epochs", "1", "--max-steps", "3", "--batch-size", "8",
-           "--val-samples", "16"]  # fmt: skip
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nproc-per-node",
+        "2",
+        "--master-port",
+        "29531",
+        "-m",
+        "vadv2.models.train",
+        "--data",
+        str(tiny_data),
+        "--out",
+        str(tmp_path),
+        "--tiny",
+        "--epochs",
+        "1",
+        "--max-steps",
+        "3",
+        "--batch-size",
+        "8",
+        "--val-samples",
+        "16",
+    ]
     result = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr[-3000:]
     _, provenance = load_checkpoint(tmp_path / "last.pt")
@@ -77,8 +112,23 @@ def test_torchrun_ddp_two_processes(tiny_data, tmp_path):
 def test_open_loop_report(tiny_data, tiny_run, tmp_path):
     out = tmp_path / "report.json"
     picture = tmp_path / "scene.png"
-    assert evaluate(["open-loop", str(tiny_run / "best.pt"), "--baseline", str(tiny_run / "best.pt"), "--data", str(tiny_data),
-                     "--out", str(out), "--picture", str(picture)]) == 0  # fmt: skip
+    assert (
+        evaluate(
+            [
+                "open-loop",
+                str(tiny_run / "best.pt"),
+                "--baseline",
+                str(tiny_run / "best.pt"),
+                "--data",
+                str(tiny_data),
+                "--out",
+                str(out),
+                "--picture",
+                str(picture),
+            ]
+        )
+        == 0
+    )
     report = json.loads(out.read_text())
     for key in ("l2_1s", "l2_2s", "l2_3s", "collision_1s", "collision_3s"):
         assert report["vadv2"][key] >= 0

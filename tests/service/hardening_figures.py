@@ -70,8 +70,10 @@ def health_under_large_bodies(server: LiveServer, info: dict, bodies: int = 4) -
             latency.append(time.perf_counter() - start)
             time.sleep(0.005)
     ms = np.array(latency) * 1e3
-    return (f"/healthz during {bodies} x {len(big) / 1e6:.1f} MB bodies: n={len(ms)} p50={np.percentile(ms, 50):.1f} ms "
-            f"p99={np.percentile(ms, 99):.1f} ms max={ms.max():.1f} ms")  # fmt: skip
+    return (
+        f"/healthz during {bodies} x {len(big) / 1e6:.1f} MB bodies: n={len(ms)} p50={np.percentile(ms, 50):.1f} ms "
+        f"p99={np.percentile(ms, 99):.1f} ms max={ms.max():.1f} ms"
+    )
 
 
 def main(model_dir: str) -> None:

@@ -45,10 +45,19 @@ def make(loop):
 
     def make(name: str, k: int = 0, deadline: float = math.inf) -> Pending:
         job = PlanJob(
-            request_id=name, navi=np.eye(6, dtype=np.float32)[0], ego_state=np.zeros(5, np.float32),
-            candidates=np.zeros((k, T, 2), np.float32), scene=None, images=None, top_k=1, threshold=0.15,
-            return_distribution=False, rule_filter=False, arrival=0.0, deadline=deadline,
-        )  # fmt: skip
+            request_id=name,
+            navi=np.eye(6, dtype=np.float32)[0],
+            ego_state=np.zeros(5, np.float32),
+            candidates=np.zeros((k, T, 2), np.float32),
+            scene=None,
+            images=None,
+            top_k=1,
+            threshold=0.15,
+            return_distribution=False,
+            rule_filter=False,
+            arrival=0.0,
+            deadline=deadline,
+        )
         return Pending(job, loop.create_future(), loop)
 
     return make

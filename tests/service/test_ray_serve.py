@@ -54,8 +54,10 @@ def test_two_replicas_serve_plans_and_share_the_load(tiny_model_dir, tmp_path, m
             assert client.ready()
             info = client.model_info()
             rng = np.random.default_rng(0)
-            scene = {g["name"]: rng.normal(size=(g["default_size"], g["d_model"])).astype(np.float32)
-                     for g in info["scene_groups"]}  # fmt: skip
+            scene = {
+                g["name"]: rng.normal(size=(g["default_size"], g["d_model"])).astype(np.float32)
+                for g in info["scene_groups"]
+            }
             plan = client.plan(scene, [20.0, 0, 0, 0, 0], top_k=3)
             assert plan.trajectories.shape == (3, info["num_waypoints"], 2)
             assert np.all(np.diff(plan.probabilities) <= 0)
@@ -66,8 +68,12 @@ def test_two_replicas_serve_plans_and_share_the_load(tiny_model_dir, tmp_path, m
                 refused.value.field
             )
         out = tmp_path / "load.json"
-        assert loadtest(["--url", url, "--mode", "closed", "--concurrency", "4", "--duration", "6",
-                         "--out", str(out)]) == 0  # fmt: skip
+        assert (
+            loadtest(
+                ["--url", url, "--mode", "closed", "--concurrency", "4", "--duration", "6", "--out", str(out)]
+            )
+            == 0
+        )
         point = json.loads(out.read_text())["points"][0]
         assert point["errors"] == {} and point["ok"] > 10
         # Both replicas answered, neither only a token share.
@@ -77,11 +83,36 @@ def test_two_replicas_serve_plans_and_share_the_load(tiny_model_dir, tmp_path, m
         # Backpressure: one replica holding one request with a one-slot Ray queue, loaded far
         # beyond what it serves, refuses the excess with 503 (Ray) or 429 (ours), never hangs.
         serve.delete("vadv2")
-        app = app_builder({"num_replicas": 1, "num_cpus": 0.5, "threads": 1, "model_dir": str(tiny_model_dir),
-                           "max_ongoing_requests": 1, "max_queued_requests": 1})  # fmt: skip
+        app = app_builder(
+            {
+                "num_replicas": 1,
+                "num_cpus": 0.5,
+                "threads": 1,
+                "model_dir": str(tiny_model_dir),
+                "max_ongoing_requests": 1,
+                "max_queued_requests": 1,
+            }
+        )
         serve.run(app, name="vadv2", route_prefix="/")
-        assert loadtest(["--url", url, "--mode", "open", "--rate", "300", "--duration", "2", "--payload", "images",
-                         "--out", str(out)]) == 0  # fmt: skip
+        assert (
+            loadtest(
+                [
+                    "--url",
+                    url,
+                    "--mode",
+                    "open",
+                    "--rate",
+                    "300",
+                    "--duration",
+                    "2",
+                    "--payload",
+                    "images",
+                    "--out",
+                    str(out),
+                ]
+            )
+            == 0
+        )
         point = json.loads(out.read_text())["points"][0]
         assert point["ok"] > 0 and set(point["errors"]) <= {"503", "429"} and point["errors"], point
     finally:

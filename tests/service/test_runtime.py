@@ -50,8 +50,9 @@ def test_a_variant_below_its_parity_gate_is_refused_and_auto_serves_fp32(tiny_mo
 def test_a_variant_that_passed_its_gate_is_served_by_default(tiny_model_dir, tmp_path):
     from vadv2.service.engine import Engine, ModelDirError
 
-    model = _with_int8_figures(tiny_model_dir, tmp_path, near_tie_agreement=1.0, delta_top1_probability_p99=0.001,
-                               decision_flips=0.0)  # fmt: skip
+    model = _with_int8_figures(
+        tiny_model_dir, tmp_path, near_tie_agreement=1.0, delta_top1_probability_p99=0.001, decision_flips=0.0
+    )
     import numpy as np
 
     int8, fp32 = Engine(model, 1, "auto"), Engine(model, 1, "fp32")
@@ -62,8 +63,11 @@ def test_a_variant_that_passed_its_gate_is_served_by_default(tiny_model_dir, tmp
         Engine(model, 1, "int8", max_batch_size=8)
     spec = fp32.info.spec
     feeds = fp32.scene_feeds(fp32.run_encoder(np.zeros((1, *spec.image_shape), np.uint8)))
-    feeds.update(navi=spec.navi(0)[None], ego_state=np.zeros((1, len(spec.ego_state_fields)), np.float32),
-                 candidates=np.zeros((1, 0, fp32.info.vocabulary.shape[1], 2), np.float32))  # fmt: skip
+    feeds.update(
+        navi=spec.navi(0)[None],
+        ego_state=np.zeros((1, len(spec.ego_state_fields)), np.float32),
+        candidates=np.zeros((1, 0, fp32.info.vocabulary.shape[1], 2), np.float32),
+    )
     # A different graph answers: the quantised one's logits are close to fp32's but not equal.
     a, b = int8.run_planner(feeds)["logits"], fp32.run_planner(feeds)["logits"]
     assert not np.array_equal(a, b) and np.corrcoef(a.ravel(), b.ravel())[0, 1] > 0.9

@@ -109,8 +109,13 @@ def test_rule_filter_ranks_only_trajectories_clear_of_the_predicted_scene(live_s
     from vadv2.contract.conflict import MAP_AHEAD, perceived_conflicts
 
     frames = images_array(info, seed=8)
-    body = {"images": to_base64(frames), "navi": 0, "ego_state": [20, 0, 0, 0, 0], "top_k": 8,
-            "return_distribution": True}  # fmt: skip
+    body = {
+        "images": to_base64(frames),
+        "navi": 0,
+        "ego_state": [20, 0, 0, 0, 0],
+        "top_k": 8,
+        "return_distribution": True,
+    }
     plain = post(live_server, body).json()
     filtered = post(live_server, {**body, "rule_filter": True}).json()
     assert "rule_filter" not in plain

@@ -33,20 +33,42 @@ def test_open_inference_protocol_v2_json_and_binary(live_server, info):
     }
     assert httpx.get(base + "/models/other").status_code == 404
     arrays = v2_inputs(info)
-    req = {"id": "r1", "inputs": [{"name": k, "shape": list(v.shape), "datatype": V2_TYPES[v.dtype], "data": v.ravel().tolist()}
-                                  for k, v in arrays.items()], "outputs": [{"name": "probabilities"}]}  # fmt: skip
+    req = {
+        "id": "r1",
+        "inputs": [
+            {"name": k, "shape": list(v.shape), "datatype": V2_TYPES[v.dtype], "data": v.ravel().tolist()}
+            for k, v in arrays.items()
+        ],
+        "outputs": [{"name": "probabilities"}],
+    }
     r = httpx.post(base + "/models/vadv2/infer", json=req)
     assert r.status_code == 200, r.text
     out = r.json()["outputs"][0]
     probs_json = np.asarray(out["data"], np.float32).reshape(out["shape"])
     assert probs_json.shape == (2, 64) and np.allclose(probs_json.sum(-1), 1, atol=1e-4)
     # The binary tensor extension, as tritonclient sends it.
-    header = {"inputs": [{"name": k, "shape": list(v.shape), "datatype": V2_TYPES[v.dtype], "parameters": {"binary_data_size": v.nbytes}}
-                         for k, v in arrays.items()], "outputs": [{"name": "probabilities", "parameters": {"binary_data": True}}]}  # fmt: skip
+    header = {
+        "inputs": [
+            {
+                "name": k,
+                "shape": list(v.shape),
+                "datatype": V2_TYPES[v.dtype],
+                "parameters": {"binary_data_size": v.nbytes},
+            }
+            for k, v in arrays.items()
+        ],
+        "outputs": [{"name": "probabilities", "parameters": {"binary_data": True}}],
+    }
     head = json.dumps(header).encode()
     body = head + b"".join(v.tobytes() for v in arrays.values())
-    r = httpx.post(base + "/models/vadv2/infer", content=body,
-                   headers={"Inference-Header-Content-Length": str(len(head)), "content-type": "application/octet-stream"})  # fmt: skip
+    r = httpx.post(
+        base + "/models/vadv2/infer",
+        content=body,
+        headers={
+            "Inference-Header-Content-Length": str(len(head)),
+            "content-type": "application/octet-stream",
+        },
+    )
     assert r.status_code == 200, r.text
     n = int(r.headers["inference-header-content-length"])
     meta = json.loads(r.content[:n])
@@ -69,8 +91,14 @@ def test_tritonclient_works_unchanged(live_server, info):
         t = triton.InferInput(k, list(v.shape), V2_TYPES[v.dtype])
         t.set_data_from_numpy(v, binary_data=True)
         inputs.append(t)
-    result = client.infer("vadv2", inputs, outputs=[triton.InferRequestedOutput("probabilities", binary_data=True),
-                                                     triton.InferRequestedOutput("logits", binary_data=False)])  # fmt: skip
+    result = client.infer(
+        "vadv2",
+        inputs,
+        outputs=[
+            triton.InferRequestedOutput("probabilities", binary_data=True),
+            triton.InferRequestedOutput("logits", binary_data=False),
+        ],
+    )
     probs, logits = result.as_numpy("probabilities"), result.as_numpy("logits")
     assert probs.shape == (3, 64) and logits.shape == (3, 64)
     np.testing.assert_allclose(

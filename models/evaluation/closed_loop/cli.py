@@ -97,11 +97,18 @@ def run(args) -> int:
     for e in results:
         by_run.setdefault((e["policy"], e["threshold"]), []).append(e)
     report = {
-        "split": args.split, "seed_base": base, "episodes_per_policy": args.episodes, "scenes": scenes,
-        "env_config": env_config, "duration_s": args.duration, "planner": planner, "baseline": args.baseline,
-        "threshold": threshold, "wall_s": round(time.time() - start, 1),
+        "split": args.split,
+        "seed_base": base,
+        "episodes_per_policy": args.episodes,
+        "scenes": scenes,
+        "env_config": env_config,
+        "duration_s": args.duration,
+        "planner": planner,
+        "baseline": args.baseline,
+        "threshold": threshold,
+        "wall_s": round(time.time() - start, 1),
         "policies": {p: summarize(by_run[(p, threshold)], reference) for p in named},
-    }  # fmt: skip
+    }
     if thresholds:
         study = sorted(set(thresholds) | ({threshold} if "vadv2-switch" in policies else set()))
         report["threshold_study"] = [
@@ -155,6 +162,17 @@ def _model_config(args) -> VADv2Config:
 
 
 def _progress(i: int, n: int, e: dict, start: float) -> None:
-    log.info("[%d/%d] %s t=%.2f %s seed %d: %s, %.0f m, fallback %d/%d (%.0f s)", i, n, e["policy"], e["threshold"],
-             e["scene"], e["seed"], "CRASH" if e["crashed"] else "ok", e["progress_m"], e["fallback_steps"],
-             e["planning_steps"], time.time() - start)  # fmt: skip
+    log.info(
+        "[%d/%d] %s t=%.2f %s seed %d: %s, %.0f m, fallback %d/%d (%.0f s)",
+        i,
+        n,
+        e["policy"],
+        e["threshold"],
+        e["scene"],
+        e["seed"],
+        "CRASH" if e["crashed"] else "ok",
+        e["progress_m"],
+        e["fallback_steps"],
+        e["planning_steps"],
+        time.time() - start,
+    )

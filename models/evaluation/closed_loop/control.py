@@ -96,8 +96,17 @@ def loop_ego_class():
             self.follow_road()
             if self.enable_lane_change:
                 self.change_lane_policy()
-            Vehicle.act(self, pursue(self.position, self.heading, self.speed, self.LENGTH, self.plan,
-                                     self.clock - self.plan_start))  # fmt: skip
+            Vehicle.act(
+                self,
+                pursue(
+                    self.position,
+                    self.heading,
+                    self.speed,
+                    self.LENGTH,
+                    self.plan,
+                    self.clock - self.plan_start,
+                ),
+            )
 
         def step(self, dt: float) -> None:
             lane, before, was_crashed = self.lane, self.position.copy(), self.crashed

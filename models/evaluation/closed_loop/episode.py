@@ -82,9 +82,15 @@ def get_planner(policy: str, settings: LoopSettings):
 
 
 def run_episode(
-    policy: str, threshold: float, scene: str, seed: int, settings: LoopSettings, config: VADv2Config,
-    recorder: list | None = None, labeller=None,
-) -> Episode:  # fmt: skip
+    policy: str,
+    threshold: float,
+    scene: str,
+    seed: int,
+    settings: LoopSettings,
+    config: VADv2Config,
+    recorder: list | None = None,
+    labeller=None,
+) -> Episode:
     """One episode. With `recorder`, each planning step's rendered frame and proposals are appended.
     With `labeller`, it is called at every planning step before the car moves, as
     labeller(env, frames, oracle) with the frames so far and the oracle's `expert_plan` from the
@@ -120,9 +126,12 @@ def run_episode(
                 proposal = Proposal(plan[None], np.ones(1, np.float32), 1.0, False, oracle_ms)
         if planner is not None and ego.scoring:
             proposal = planner.plan(
-                np.stack(frames[-config.image_history :]), hw.ego_state(ego), 0,  # 0: follow_lane
-                threshold if policy == "vadv2-switch" else 0.0, policy == "vadv2-filter",
-            )  # fmt: skip
+                np.stack(frames[-config.image_history :]),
+                hw.ego_state(ego),
+                0,  # 0: follow_lane
+                threshold if policy == "vadv2-switch" else 0.0,
+                policy == "vadv2-filter",
+            )
         if proposal is not None:
             steps += 1
             fallbacks += proposal.fallback
@@ -142,13 +151,24 @@ def run_episode(
     env.close()
     jerk, lat_mean, lat_p95 = comfort(ego.trace)
     return Episode(
-        policy=policy, threshold=threshold, scene=scene, seed=seed, crashed=bool(ego.crashed),
-        crash_time_s=round(ego.clock, 2) if ego.crashed else None, crash_partner_xy=partner,
-        offroad_s=round(ego.offroad_s, 2), offroad_events=ego.offroad_events,
-        progress_m=round(ego.progress, 2), duration_s=round(ego.clock, 2), planning_steps=steps,
-        fallback_steps=int(fallbacks), mean_abs_jerk=jerk, mean_abs_lat_accel=lat_mean, p95_abs_lat_accel=lat_p95,
+        policy=policy,
+        threshold=threshold,
+        scene=scene,
+        seed=seed,
+        crashed=bool(ego.crashed),
+        crash_time_s=round(ego.clock, 2) if ego.crashed else None,
+        crash_partner_xy=partner,
+        offroad_s=round(ego.offroad_s, 2),
+        offroad_events=ego.offroad_events,
+        progress_m=round(ego.progress, 2),
+        duration_s=round(ego.clock, 2),
+        planning_steps=steps,
+        fallback_steps=int(fallbacks),
+        mean_abs_jerk=jerk,
+        mean_abs_lat_accel=lat_mean,
+        p95_abs_lat_accel=lat_p95,
         latency_ms=[round(x, 2) for x in latency],
-    )  # fmt: skip
+    )
 
 
 def _crash_partner(env, ego) -> list[float] | None:

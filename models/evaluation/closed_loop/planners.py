@@ -41,8 +41,14 @@ class ServicePlanner:
 
     def plan(self, images, ego_state, navi, threshold: float, rule_filter: bool) -> Proposal:
         start = time.perf_counter()
-        plan = self.client.plan_images(images, [float(v) for v in ego_state], navi, top_k=TOP_K,
-                                       confidence_threshold=threshold, rule_filter=rule_filter)  # fmt: skip
+        plan = self.client.plan_images(
+            images,
+            [float(v) for v in ego_state],
+            navi,
+            top_k=TOP_K,
+            confidence_threshold=threshold,
+            rule_filter=rule_filter,
+        )
         return proposal_from_plan(plan, (time.perf_counter() - start) * 1000.0)
 
 
@@ -62,8 +68,13 @@ class ModelDirPlanner:
         from vadv2.service.protocol import PlanRequest
 
         start = time.perf_counter()
-        req = PlanRequest(navi=navi, ego_state=[float(v) for v in ego_state], top_k=TOP_K,
-                          confidence_threshold=threshold, rule_filter=rule_filter)  # fmt: skip
+        req = PlanRequest(
+            navi=navi,
+            ego_state=[float(v) for v in ego_state],
+            top_k=TOP_K,
+            confidence_threshold=threshold,
+            rule_filter=rule_filter,
+        )
         job = decode(req, {"images": images}, self.engine.info, self.settings, time.monotonic())
         row = run_batch(self.engine, [job])[0]
         plan = Plan.from_response(encode(job, row, self.engine.info, time.monotonic()).model_dump())

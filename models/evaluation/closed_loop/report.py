@@ -76,17 +76,26 @@ def markdown(report: dict) -> str:
         return f.format(v) + (f" [{ci[0]:.0%}, {ci[1]:.0%}]" if ci else "")
 
     pols = report["policies"]
-    lines = ["| policy | episodes | " + " | ".join(label for _, label, _ in ROWS) + " |",
-             "| --- | --- |" + " --- |" * len(ROWS)]  # fmt: skip
+    lines = [
+        "| policy | episodes | " + " | ".join(label for _, label, _ in ROWS) + " |",
+        "| --- | --- |" + " --- |" * len(ROWS),
+    ]
     for name, m in pols.items():
         label = f"{name} (threshold {report['threshold']:g})" if name == "vadv2-switch" else name
         lines.append(f"| {label} | {m['episodes']} | " + " | ".join(fmt(m, k, f) for k, _, f in ROWS) + " |")
     if report.get("threshold_study"):
-        lines += ["", "Threshold study (vadv2-switch):", "",
-                  "| threshold | collision rate | fallback rate | progress (m) | DS |", "| --- | --- | --- | --- | --- |"]  # fmt: skip
+        lines += [
+            "",
+            "Threshold study (vadv2-switch):",
+            "",
+            "| threshold | collision rate | fallback rate | progress (m) | DS |",
+            "| --- | --- | --- | --- | --- |",
+        ]
         for row in report["threshold_study"]:
-            lines.append(f"| {row['threshold']:.3f} | {row['collision_rate']:.1%} | {row['fallback_rate']:.1%} | "
-                         f"{row['progress_m']:.0f} | {row['driving_score']:.3f} |")  # fmt: skip
+            lines.append(
+                f"| {row['threshold']:.3f} | {row['collision_rate']:.1%} | {row['fallback_rate']:.1%} | "
+                f"{row['progress_m']:.0f} | {row['driving_score']:.3f} |"
+            )
         rec = report.get("recommended_threshold")
         lines += [
             "",

@@ -93,7 +93,7 @@ def run_episode(scene: str, seed: int, config: VADv2Config, duration: float) -> 
 SAMPLE_KEYS = (
     "frame_index", "ego_state", "navi", "trajectory", "agent_boxes", "agent_velocity", "agent_future",
     "agent_future_valid", "agent_valid", "map_points", "map_classes", "map_valid",
-)  # fmt: skip
+)
 
 
 def write_shard(path: Path, episodes: list[tuple[str, int, dict]]) -> int:
@@ -153,12 +153,12 @@ def main(argv: list[str] | None = None, drivers: Mapping[str, Driver] | None = N
         help="who drives: the expert (demonstrations, labelled by what it then drove), or recovery data labelled "
         "by the oracle from every visited state: vadv2 (DAgger: the learned planner of --planner-dir drives) or "
         "dart (the oracle with perturbations) (default expert)",
-    )  # fmt: skip
+    )
     parser.add_argument("--planner-dir", help="exported model directory that drives with --driver vadv2 (default: the shipped one)")
     parser.add_argument(
         "--seed-offset", type=int, default=0,
         help="added to every split's seeds, so recovery rounds visit episodes of their own (default 0)",
-    )  # fmt: skip
+    )
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     from vadv2.contract.config import tiny_config
@@ -194,7 +194,7 @@ def main(argv: list[str] | None = None, drivers: Mapping[str, Driver] | None = N
             manifest_path.write_text(json.dumps(manifest, indent=1))
             rate = sum(s["samples"] for s in manifest["shards"].values()) / max(time.time() - start, 1e-6)
             log.info("[%d/%d] %s: %d samples, %d dropped (%.0f samples/s overall)", done, len(todo), Path(path).name,
-                     result["samples"], len(result["dropped"]), rate)  # fmt: skip
+                     result["samples"], len(result["dropped"]), rate)
     manifest.update(
         {
             "config": {k: config.to_dict()[k] for k in ("image_history", "image_height", "image_width", "image_scale", "num_waypoints", "dt", "map_points")},

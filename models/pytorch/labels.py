@@ -1,0 +1,86 @@
+"""The run's vocabulary (FTS from the training demonstrations, with k-means beside it for the
+paper's sampling table) and its training labels (best-matching entry and conflict bits per
+sample), each cached in the run folder."""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch.distributed as dist
+
+from vadv2.contract.config import VADv2Config
+
+from .data.dataset import DemoSplit, compute_targets
+from .vocabulary import build_vocabulary, discretization_error, load_vocabulary, save_vocabulary
+
+log = logging.getLogger("vadv2.train")
+
+
+def prepare_vocabulary(args, config: VADv2Config, train: DemoSplit, out: Path) -> np.ndarray:
+    """FTS vocabulary from the training demonstrations, with k-means' discretisation error
+    beside it (the paper's sampling table). Cached in the run folder."""
+    path = out / "vocabulary.npy"
+    if args.vocabulary:
+        vocab, _ = load_vocabulary(args.vocabulary)
+        if path.resolve() != Path(args.vocabulary).resolve():
+            save_vocabulary(path, vocab, config.dt, {"method": "reused", "source": str(args.vocabulary)})
+        return vocab
+    if path.exists():
+        return load_vocabulary(path)[0]
+    actions = train.arrays["trajectory"]
+    start = time.perf_counter()
+    vocab = build_vocabulary(actions, config.vocab_size, "fts", seed=args.seed)
+    fts_seconds = time.perf_counter() - start
+    kmeans = build_vocabulary(actions, config.vocab_size, "kmeans", seed=args.seed)
+    report = {
+        "fts": discretization_error(actions, vocab),
+        "kmeans": discretization_error(actions, kmeans),
+        "fts_seconds": fts_seconds,
+    }
+    save_vocabulary(
+        path, vocab, config.dt, {"method": "fts", "seed": args.seed, "source": args.data, "report": report}
+    )
+    log.info(
+        "vocabulary: FTS avg/max L2 %.3f/%.3f m, k-means %.3f/%.3f m",
+        report["fts"]["avg_l2"],
+        report["fts"]["max_l2"],
+        report["kmeans"]["avg_l2"],
+        report["kmeans"]["max_l2"],
+    )
+    return vocab
+
+
+def prepare_targets(split: DemoSplit, vocab: np.ndarray, path: Path, workers: int) -> dict[str, np.ndarray]:
+    key = hashlib.sha256(vocab.tobytes() + split.arrays["trajectory"].tobytes()).hexdigest()[:16]
+    if path.exists():
+        with np.load(path) as cached:
+            if str(cached["key"]) == key:
+                return {k: cached[k] for k in ("target_index", "conflict_bits")}
+    start = time.perf_counter()
+    targets = compute_targets(split, vocab, workers)
+    np.savez(path, key=key, **targets)
+    log.info("conflict labels for %d samples in %.0f s -> %s", len(split), time.perf_counter() - start, path)
+    return targets
+
+
+def build_labels(
+    args, config: VADv2Config, train: DemoSplit, val: DemoSplit, out: Path, rank: int, world: int
+):
+    """(vocabulary, train targets, val targets). Rank 0 builds the vocabulary and labels; the
+    others wait and read the cached files."""
+    if rank == 0:
+        vocab = prepare_vocabulary(args, config, train, out)
+        train_targets = prepare_targets(train, vocab, out / "targets-train.npz", workers=os.cpu_count() or 1)
+        val_targets = prepare_targets(val, vocab, out / "targets-val.npz", workers=os.cpu_count() or 1)
+    if world > 1:
+        dist.barrier()
+    if rank != 0:
+        vocab = load_vocabulary(out / "vocabulary.npy")[0]
+        train_targets = prepare_targets(train, vocab, out / "targets-train.npz", 1)
+        val_targets = prepare_targets(val, vocab, out / "targets-val.npz", 1)
+    return vocab, train_targets, val_targets
