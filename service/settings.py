@@ -9,6 +9,8 @@ from pathlib import Path
 from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from vadv2.contract.manifest import DEFAULT_CONFIDENCE_THRESHOLD
+
 
 def default_model_dir() -> Path:
     """The shipped default model: the newest version under service/model_repository/vadv2."""
@@ -47,12 +49,11 @@ class Settings(BaseSettings):
     deadline_ms: float = Field(
         2000.0, gt=0, le=600_000, description="default per-request deadline (504 when exceeded)"
     )
-    # From the closed-loop threshold study of the default model on validation seeds
-    # (models/default/closed-loop-val.md, 21 episodes per threshold, after calibration): 0.1, 0.15
-    # and 0.2 never collided, at 15 %, 18 % and 23 % fallback; 0.15 had the higher driving score of
-    # the two within a 20 % fallback budget. 0.05 hands over only 8 % but collides in 2 of 21.
     confidence_threshold: float = Field(
-        0.15, ge=0, le=1, description="top-1 probability below which the decision is fallback"
+        DEFAULT_CONFIDENCE_THRESHOLD,
+        ge=0,
+        le=1,
+        description="top-1 probability below which the decision is fallback",
     )
     threshold_min: float = Field(0.0, ge=0, le=1, description="lowest threshold a request may ask for")
     threshold_max: float = Field(0.5, ge=0, le=1, description="highest threshold a request may ask for")

@@ -102,7 +102,12 @@ FileKey = Literal[
 # validation scenes): the trajectory it ranks first keeps >= 0.95x fp32's top-1 probability in
 # >= 99.5 % of scenes (a swap inside a near-tie is allowed), |delta top-1 probability| p99 <= 0.01,
 # and at most 0.5 % of learned/fallback decisions flip at the switching threshold.
-DEFAULT_CONFIDENCE_THRESHOLD = 0.15  # chosen on closed-loop validation seeds (README)
+# The switching threshold the service defaults to and the gate counts flips at. From the
+# closed-loop threshold study of the default model on validation seeds, after calibration
+# (models/default/closed-loop-val.md): 0.1, 0.15 and 0.2 never collided, at 15 %, 18 % and 23 %
+# fallback; 0.15 had the higher driving score of the two within a 20 % fallback budget. 0.05 hands
+# over only 8 % but collides in 2 of 21.
+DEFAULT_CONFIDENCE_THRESHOLD = 0.15
 NEAR_TIE = 0.95
 GATE = {
     "near_tie_agreement": (">=", 0.995),
