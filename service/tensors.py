@@ -15,29 +15,11 @@ import math
 import numpy as np
 import safetensors
 
+from vadv2.contract.dtypes import dtype_names
 from vadv2.contract.features import InputError
 
-# safetensors dtype names <-> numpy, little-endian
-DTYPES = {
-    "F32": "<f4",
-    "F64": "<f8",
-    "F16": "<f2",
-    "I64": "<i8",
-    "I32": "<i4",
-    "I16": "<i2",
-    "I8": "i1",
-    "U8": "u1",
-    "BOOL": "?",
-}
-JSON_DTYPES = {
-    "float32": "<f4",
-    "float64": "<f8",
-    "float16": "<f2",
-    "int64": "<i8",
-    "int32": "<i4",
-    "uint8": "u1",
-    "bool": "?",
-}
+DTYPES = dtype_names("safetensors")
+JSON_DTYPES = dtype_names("json")
 MAX_DIMS = 8  # no input has more than 4; a bound keeps shape checks cheap
 
 

@@ -19,8 +19,8 @@ from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse, Response
 from pydantic import ValidationError
 
+from vadv2.contract.dtypes import dtype_names
 from vadv2.contract.features import InputError
-from vadv2.contract.manifest import DTYPES
 
 from .decoding import parse_json, read_body, unless_disconnected, validation_error
 from .errors import ServiceError
@@ -37,15 +37,8 @@ from .protocol import (
 )
 from .tensors import element_count
 
-V2_DTYPES = {
-    "BOOL": "?",
-    "UINT8": "u1",
-    "INT32": "<i4",
-    "INT64": "<i8",
-    "FP16": "<f2",
-    "FP32": "<f4",
-    "FP64": "<f8",
-}
+V2_DTYPES = dtype_names("v2")
+JSON_NAMES = dtype_names("json")  # the manifest's tensor specs name types as JSON does
 V2_NAMES = {np.dtype(v): k for k, v in V2_DTYPES.items()}
 HEADER_LENGTH = "inference-header-content-length"
 OUTPUTS = ("logits", "probabilities", "candidate_logits", "candidate_probabilities")
@@ -82,11 +75,11 @@ def build_router(get_state) -> APIRouter:
         info = check_model(get_state(request), name)
         m = info.manifest.planner
         meta = [
-            V2TensorMeta(name=s.name, datatype=V2_NAMES[np.dtype(DTYPES[s.dtype])], shape=_shape(s.shape))
+            V2TensorMeta(name=s.name, datatype=V2_NAMES[np.dtype(JSON_NAMES[s.dtype])], shape=_shape(s.shape))
             for s in m.inputs
         ]
         outs = [
-            V2TensorMeta(name=s.name, datatype=V2_NAMES[np.dtype(DTYPES[s.dtype])], shape=_shape(s.shape))
+            V2TensorMeta(name=s.name, datatype=V2_NAMES[np.dtype(JSON_NAMES[s.dtype])], shape=_shape(s.shape))
             for s in m.outputs
         ]
         return V2ModelMetadata(

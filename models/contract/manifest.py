@@ -27,9 +27,6 @@ from .config import VADv2Config
 # 2: each fact once (schema 1 also kept navi classes, ego fields and scene groups at the top level).
 MANIFEST_SCHEMA = 2
 
-# The element types a graph's tensors may have, with their numpy (little-endian) codes.
-DTYPES = {"float32": "<f4", "bool": "|b1", "uint8": "|u1"}
-
 
 class ManifestError(ValueError):
     """A model directory that is not a readable vadv2 export; the message names the file."""
@@ -104,10 +101,10 @@ FileKey = Literal[
 # and at most 0.5 % of learned/fallback decisions flip at the switching threshold.
 # The switching threshold the service defaults to and the gate counts flips at. From the
 # closed-loop threshold study of the default model on validation seeds, after calibration
-# (models/default/closed-loop-val.md): 0.1, 0.15 and 0.2 never collided, at 15 %, 18 % and 23 %
-# fallback; 0.15 had the higher driving score of the two within a 20 % fallback budget. 0.05 hands
-# over only 8 % but collides in 2 of 21.
-DEFAULT_CONFIDENCE_THRESHOLD = 0.15
+# (models/default/closed-loop-val.md, 21 episodes per threshold): 0.1, 0.15 and 0.2 never collided,
+# at 15 %, 19 % and 24 % fallback, with the same driving score; 0.1 hands over the fewest steps.
+# 0.05 hands over 8 % but collides in 1 of 21.
+DEFAULT_CONFIDENCE_THRESHOLD = 0.1
 NEAR_TIE = 0.95
 GATE = {
     "near_tie_agreement": (">=", 0.995),
