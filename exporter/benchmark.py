@@ -19,21 +19,14 @@ from pathlib import Path
 
 import numpy as np
 import onnx
-import onnxruntime as ort
 import torch
 from onnx import TensorProto, helper
 from torch.utils.flop_counter import FlopCounterMode
 
 from vadv2.contract.manifest import Manifest
+from vadv2.contract.sessions import cpu_session
 from vadv2.models.checkpoint import load_checkpoint
 from vadv2.models.scene_tokens import SceneTokens
-
-
-def session(path: Path, threads: int) -> ort.InferenceSession:
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = threads
-    opts.inter_op_num_threads = 1
-    return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
 
 
 def median_ms(fn, runs: int, warmup: int = 3) -> float:
@@ -62,7 +55,7 @@ def matmul_peak_gflops(threads: int, tmp: Path, runs: int) -> float:
         graph = helper.make_graph([helper.make_node("MatMul", ["a", "b"], ["y"])], "mm", [a], [y], [b])
         path = tmp / f"mm_{m}_{k}_{n}.onnx"
         onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), str(path))
-        sess = session(path, threads)
+        sess = cpu_session(path, threads)
         x = np.random.default_rng(1).normal(size=(m, k)).astype(np.float32)
         ms = median_ms(lambda sess=sess, x=x: sess.run(None, {"a": x}), runs)
         best = max(best, 2 * m * k * n / (ms / 1000) / 1e9)
@@ -121,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
             eager = median_ms(lambda scene=scene, navi=navi, ego=ego: planner(scene, navi, ego), args.runs)
         rows.append({"engine": "PyTorch eager", "batch": b, "median_ms": eager, "gflop": flops / 1e9})
         for name, path in engines.items():
-            sess = session(model_dir / path, args.threads)
+            sess = cpu_session(model_dir / path, args.threads)
             ms = median_ms(lambda sess=sess, feeds=feeds: sess.run(None, feeds), args.runs)
             rows.append({"engine": name, "batch": b, "median_ms": ms, "gflop": flops / 1e9})
     for r in rows:

@@ -31,6 +31,7 @@ from vadv2.contract.manifest import (
     SourceCheckpoint,
     sha256_file,
 )
+from vadv2.contract.sessions import cpu_session
 from vadv2.models.checkpoint import CheckpointError, load_checkpoint
 from vadv2.models.model import VADv2
 
@@ -86,13 +87,8 @@ def fold_constants(path: Path) -> None:
     """Fold everything computed from constants alone (the exporter leaves e.g. the first stage's
     query projection of the vocabulary as a Gemm on two initializers) with onnxruntime's basic
     level: standard-ONNX rewrites only, so the file stays portable."""
-    import onnxruntime as ort
-
-    opts = ort.SessionOptions()
-    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_BASIC
     tmp = path.with_suffix(".folded.onnx")
-    opts.optimized_model_filepath = str(tmp)
-    ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    cpu_session(path, level="basic", save_to=tmp)
     tmp.replace(path)
 
 
@@ -104,12 +100,7 @@ def next_version(root: Path) -> str:
 def optimize_offline(src: Path, dst: Path) -> None:
     """Save onnxruntime's extended-level optimised graph: the service then starts without
     re-optimising (the extended level is portable across CPUs, unlike the layout level)."""
-    import onnxruntime as ort
-
-    opts = ort.SessionOptions()
-    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED
-    opts.optimized_model_filepath = str(dst)
-    ort.InferenceSession(str(src), opts, providers=["CPUExecutionProvider"])
+    cpu_session(src, level="extended", save_to=dst)
 
 
 def quantize_int8(src: Path, dst: Path) -> None:

@@ -9,6 +9,7 @@ import torch
 
 from vadv2.contract.features import FeatureSpec
 from vadv2.contract.manifest import DEFAULT_CONFIDENCE_THRESHOLD, NEAR_TIE, EncoderParity, PlannerParity
+from vadv2.contract.sessions import cpu_session
 from vadv2.models.model import VADv2
 
 
@@ -45,14 +46,8 @@ def parity_inputs(model: VADv2, data: Path | None, samples: int) -> tuple[np.nda
     return f["images"], f["navi"], f["ego_state"], candidates.astype(np.float32)
 
 
-def _session(path: Path):
-    import onnxruntime as ort
-
-    return ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-
-
 def encoder_parity(model: VADv2, path: Path, images: np.ndarray) -> EncoderParity:
-    sess = _session(path)
+    sess = cpu_session(path)
     names = [o.name for o in sess.get_outputs()]
     with torch.no_grad():
         scene, pred = model.scene_encoder(torch.from_numpy(images))
@@ -86,7 +81,7 @@ def planner_parity(
     same (PyTorch) scene tokens: logit differences, plain and near-tie-aware top-1 agreement, top-10
     overlap, the top-1 probability's change and the switching decisions it flips at `threshold`.
     Probabilities are over all N + K entries, as the service ranks them."""
-    sess = _session(path)
+    sess = cpu_session(path)
     with torch.no_grad():
         scene, _ = model.scene_encoder(torch.from_numpy(images))
         nv, eg = torch.from_numpy(navi), torch.from_numpy(ego)

@@ -9,10 +9,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import onnxruntime as ort
 
 from vadv2.contract.features import FeatureSpec
 from vadv2.contract.manifest import Manifest, ManifestError
+from vadv2.contract.sessions import cpu_session
 
 log = logging.getLogger("vadv2.service")
 
@@ -77,11 +77,6 @@ def load_manifest(model_dir: Path) -> ModelInfo:
 class Engine:
     def __init__(self, model_dir: Path, threads: int, planner_variant: str = "fp32", max_batch_size: int = 1):
         self.info = load_manifest(model_dir)
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = threads
-        opts.inter_op_num_threads = 1
-        opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-
         manifest = self.info.manifest
         # Dynamic int8 quantises activations with one scale per batch tensor, so a request's scores
         # would move with its batch neighbours and its padding: the gate measured it alone.
@@ -99,12 +94,8 @@ class Engine:
         self.planner_variant = planner_variant
         planner_key = "planner" if planner_variant == "fp32" else f"planner_{planner_variant}"
         try:
-            self.planner = ort.InferenceSession(
-                str(model_dir / manifest.path_of(planner_key)), opts, providers=["CPUExecutionProvider"]
-            )
-            self.encoder = ort.InferenceSession(
-                str(model_dir / manifest.path_of("encoder")), opts, providers=["CPUExecutionProvider"]
-            )
+            self.planner = cpu_session(model_dir / manifest.path_of(planner_key), threads)
+            self.encoder = cpu_session(model_dir / manifest.path_of("encoder"), threads)
         except Exception as exc:  # onnxruntime raises its own untyped errors for bad graphs
             raise ModelDirError(
                 f"{model_dir}: onnxruntime cannot load the graphs ({str(exc).splitlines()[0][:200]})"

@@ -27,6 +27,7 @@ import numpy as np
 from vadv2_client.loadtest import make_payloads, run_closed, run_open, summarize
 
 from vadv2.contract.manifest import Manifest
+from vadv2.contract.sessions import cpu_session
 
 NAIVE_APP = textwrap.dedent("""
     import os, torch, numpy as np
@@ -88,15 +89,10 @@ def load_server(
 
 def bare(model_dir: Path, threads: int, duration: float, rates: list[float]) -> dict:
     """The planner session in-process, one request at a time, on the service's inputs."""
-    import onnxruntime as ort
 
     manifest = Manifest.load(model_dir)
     c = manifest.config
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = threads
-    sess = ort.InferenceSession(
-        str(model_dir / manifest.path_of("planner")), opts, providers=["CPUExecutionProvider"]
-    )
+    sess = cpu_session(model_dir / manifest.path_of("planner"), threads)
     rng = np.random.default_rng(0)
     feeds = {
         "navi": np.eye(len(c.navi_classes), dtype=np.float32)[:1],
