@@ -99,12 +99,12 @@ FileKey = Literal[
 # validation scenes): the trajectory it ranks first keeps >= 0.95x fp32's top-1 probability in
 # >= 99.5 % of scenes (a swap inside a near-tie is allowed), |delta top-1 probability| p99 <= 0.01,
 # and at most 0.5 % of learned/fallback decisions flip at the switching threshold.
-# The switching threshold the service defaults to and the gate counts flips at. From the
-# closed-loop threshold study of the default model on validation seeds, after calibration
-# (models/default/closed-loop-val.md, 21 episodes per threshold): 0.1, 0.15 and 0.2 never collided,
-# at 15 %, 19 % and 24 % fallback, with the same driving score; 0.1 hands over the fewest steps.
-# 0.05 hands over 8 % but collides in 1 of 21.
-DEFAULT_CONFIDENCE_THRESHOLD = 0.1
+# The switching threshold the service defaults to and the gate counts flips at. Chosen on
+# closed-loop validation seeds only, after calibration (models/default/closed-loop-val.md): 21
+# episodes per threshold could not separate 0.1, 0.15 and 0.2 (no collision each), so the study
+# was rerun on 56: 0.1 collided in 8.9 % of episodes at 14.9 % fallback, 0.15 in 3.6 % at 19.2 %,
+# 0.2 in 3.6 % at 21.6 %. 0.15: fewest collisions within a 20 % fallback budget.
+DEFAULT_CONFIDENCE_THRESHOLD = 0.15
 NEAR_TIE = 0.95
 GATE = {
     "near_tie_agreement": (">=", 0.995),
