@@ -119,17 +119,21 @@ class Engine:
             f"{g}_{part}": encoded[f"{g}_{part}"] for g, _ in self.info.groups for part in ("tokens", "mask")
         }
 
+    def blank_feeds(self) -> dict[str, np.ndarray]:
+        """Planner feeds for one blank scene (the encoder runs on black frames): follow_lane, ego
+        at rest, no candidates."""
+        spec = self.info.spec
+        feeds = self.scene_feeds(self.run_encoder(np.zeros((1, *spec.image_shape), np.uint8)))
+        feeds.update(
+            navi=spec.navi(0)[None],
+            ego_state=np.zeros((1, len(spec.ego_state_fields)), np.float32),
+            candidates=np.zeros((1, 0, self.info.vocabulary.shape[1], 2), np.float32),
+        )
+        return feeds
+
     def warm_up(self, runs: int) -> float:
         """Runs both graphs on a blank scene; returns the seconds it took."""
         start = time.perf_counter()
-        spec = self.info.spec
-        images = np.zeros((1, *spec.image_shape), np.uint8)
         for _ in range(runs):
-            feeds = self.scene_feeds(self.run_encoder(images))
-            feeds.update(
-                navi=spec.navi(0)[None],
-                ego_state=np.zeros((1, len(spec.ego_state_fields)), np.float32),
-                candidates=np.zeros((1, 0, self.info.vocabulary.shape[1], 2), np.float32),
-            )
-            self.run_planner(feeds)
+            self.run_planner(self.blank_feeds())
         return time.perf_counter() - start

@@ -10,9 +10,7 @@ from fastapi import APIRouter, Query, Request
 from fastapi.responses import Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
-from vadv2.contract.features import InputError
-
-from .decoding import SAFETENSORS, decode_plan_body, read_body, unless_disconnected
+from .decoding import SAFETENSORS, decode_plan_body
 from .errors import ServiceError, error_response
 from .pipeline import encode
 from .protocol import GroupSpec, Health, ModelSummary, PlanResponse
@@ -43,14 +41,8 @@ router = APIRouter()
 async def plan(request: Request, st: StateDep) -> Response:
     """Plan from an encoded scene or from sensor images."""
     arrival = time.monotonic()
-    if not st.ready:
-        raise ServiceError(503, "not_ready", "model is loading or shutting down", retry_after=1)
-    body = await read_body(request, st.settings.max_body_bytes)
     ctype = request.headers.get("content-type", "application/json").split(";")[0].strip()
-    try:
-        job = await unless_disconnected(request, st.decoder.run(decode_plan_body, body, ctype, arrival))
-    except InputError as exc:
-        raise ServiceError.from_input(exc) from None
+    job = await st.decode(request, decode_plan_body, ctype, arrival)
     [(row, started)] = await st.run(request, [job], "scene")
     response = encode(job, row, st.engine.info, started)
     st.metrics.decisions.labels(response.decision.planner).inc()

@@ -11,8 +11,10 @@ from typing import Annotated
 import numpy as np
 from fastapi import Depends, Request
 
+from vadv2.contract.features import InputError
+
 from .batcher import Batcher, DeadlineExceeded, Overloaded, Pending
-from .decoding import Decoder, unless_disconnected
+from .decoding import Decoder, read_body, unless_disconnected
 from .engine import Engine
 from .errors import ServiceError
 from .metrics import Metrics
@@ -59,6 +61,17 @@ class State:
             )
         for p in batch:
             m.queue_wait.observe(max(started - p.job.arrival - p.job.decode_ms / 1000.0, 0.0))
+
+    async def decode(self, request: Request, decoder, *args):
+        """**decode** -> admit -> submit -> wait -> encode: 503 until ready, the body read within its
+        limit, `decoder(body, *args, info=, settings=)` run off the event loop, InputError as 4xx."""
+        if not self.ready:
+            raise ServiceError(503, "not_ready", "model is loading or shutting down", retry_after=1)
+        body = await read_body(request, self.settings.max_body_bytes)
+        try:
+            return await unless_disconnected(request, self.decoder.run(decoder, body, *args))
+        except InputError as exc:
+            raise ServiceError.from_input(exc) from None
 
     async def run(self, request: Request, jobs: list[PlanJob], field: str) -> list[tuple[dict, float]]:
         """decode -> **admit -> submit -> wait** -> encode: the steps /plan and v2 share, so both

@@ -22,7 +22,7 @@ from pydantic import ValidationError
 from vadv2.contract.dtypes import dtype_names
 from vadv2.contract.features import InputError
 
-from .decoding import parse_json, read_body, unless_disconnected, validation_error
+from .decoding import parse_json, validation_error
 from .errors import ServiceError
 from .pipeline import PlanJob, parse_array, parse_navi, parse_scene_group
 from .protocol import (
@@ -114,15 +114,9 @@ def build_router(get_state) -> APIRouter:
         arrival = time.monotonic()
         st = get_state(request)
         info = check_model(st, name)
-        if not st.ready:
-            raise ServiceError(503, "not_ready", "model is loading or shutting down", retry_after=1)
-        body = await read_body(request, st.settings.max_body_bytes)
-        try:
-            request_id, wanted, jobs = await unless_disconnected(
-                request, st.decoder.run(decode_v2_body, body, request.headers.get(HEADER_LENGTH), arrival)
-            )
-        except InputError as exc:
-            raise ServiceError.from_input(exc) from None
+        request_id, wanted, jobs = await st.decode(
+            request, decode_v2_body, request.headers.get(HEADER_LENGTH), arrival
+        )
         rows = [row for row, _ in await st.run(request, jobs, "inputs")]
         outputs = {k: np.stack([r[k] for r in rows]) for k in OUTPUTS}
         return _encode(info, request_id, outputs, wanted)

@@ -61,13 +61,7 @@ def test_a_variant_that_passed_its_gate_is_served_by_default(tiny_model_dir, tmp
     assert Engine(model, 1, "auto", max_batch_size=8).planner_variant == "fp32"
     with pytest.raises(ModelDirError, match="depend on the rest of its batch"):
         Engine(model, 1, "int8", max_batch_size=8)
-    spec = fp32.info.spec
-    feeds = fp32.scene_feeds(fp32.run_encoder(np.zeros((1, *spec.image_shape), np.uint8)))
-    feeds.update(
-        navi=spec.navi(0)[None],
-        ego_state=np.zeros((1, len(spec.ego_state_fields)), np.float32),
-        candidates=np.zeros((1, 0, fp32.info.vocabulary.shape[1], 2), np.float32),
-    )
+    feeds = fp32.blank_feeds()
     # A different graph answers: the quantised one's logits are close to fp32's but not equal.
     a, b = int8.run_planner(feeds)["logits"], fp32.run_planner(feeds)["logits"]
     assert not np.array_equal(a, b) and np.corrcoef(a.ravel(), b.ravel())[0, 1] > 0.9
