@@ -118,7 +118,7 @@ def plan(base: str) -> None:
         t = resp["timings"]
         print(
             f"/plan {kind}: 200, {len(resp['trajectories'])} trajectories, top1 {resp['confidence']['top1']:.3f}, "
-            f"decision {resp['decision']['planner']}, encoder {t['encoder_ms']:.1f} ms, planner {t['planner_ms']:.1f} ms, "
+            f"decision {resp['decision']['use']}, encoder {t['encoder_ms']:.1f} ms, planner {t['planner_ms']:.1f} ms, "
             f"total {t['total_ms']:.1f} ms"
         )
     code, resp = call("POST", f"{base}/plan", {"navi": "nowhere"})

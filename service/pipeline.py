@@ -353,7 +353,7 @@ def encode(job: PlanJob, row: dict[str, np.ndarray], info: ModelInfo, started: f
     reason = f"top-1 probability {conf.top1:.4f} {'>=' if learned else '<'} threshold {job.threshold:.4f}"
     if report is not None and report.all_conflicting:
         learned, reason = False, "every trajectory conflicts with the predicted agents or lanes"
-    decision = Decision(planner="learned" if learned else "fallback", threshold=job.threshold, reason=reason)
+    decision = Decision(use="learned" if learned else "fallback", threshold=job.threshold, reason=reason)
     encode_ms = (time.perf_counter() - t0) * 1000.0
     now = time.monotonic()
     timings = Timings(

@@ -160,8 +160,8 @@ class Confidence(BaseModel):
 
 
 class Decision(BaseModel):
-    planner: Literal["learned", "fallback"] = Field(
-        description="fallback: hand over to the rule-based planner"
+    use: Literal["learned", "fallback"] = Field(
+        description="which planner drives: learned (the top-1 trajectory) or fallback (hand over to the rule-based planner)"
     )
     threshold: float
     reason: str

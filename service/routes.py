@@ -45,12 +45,12 @@ async def plan(request: Request, st: StateDep) -> Response:
     job = await st.decode(request, decode_plan_body, ctype, arrival)
     [(row, started)] = await st.run(request, [job], "scene")
     response = encode(job, row, st.engine.info, started)
-    st.metrics.decisions.labels(response.decision.planner).inc()
+    st.metrics.decisions.labels(response.decision.use).inc()
     log.info(
         "plan",
         extra={
             "request_id": job.request_id,
-            "decision": response.decision.planner,
+            "decision": response.decision.use,
             "top1": response.confidence.top1,
             "total_ms": round(response.timings.total_ms, 2),
             "batch_size": response.timings.batch_size,

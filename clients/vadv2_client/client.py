@@ -73,7 +73,7 @@ class Plan:
             sources=[t["source"] for t in ranked],
             indices=np.array([t["index"] for t in ranked]),
             confidence=Confidence(**body["confidence"]),
-            decision=body["decision"]["planner"],
+            decision=body["decision"]["use"],
             threshold=body["decision"]["threshold"],
             reason=body["decision"]["reason"],
             model=body["model"],

@@ -15,12 +15,14 @@ sample has every field a demonstration has and both sit in the same shards.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from vadv2.contract.config import VADv2Config
 from vadv2.models.data.generate import SAMPLE_KEYS
 
-from .closed_loop.episode import LoopSettings, run_episode
+from .closed_loop.episode import LoopSettings, PlannerSource, run_episode
 
 
 def collect_episode(
@@ -66,5 +68,11 @@ def collect_for_data(
 ) -> dict | None:
     """`collect_episode` in the shape `vadv2-data`'s workers call (one planner thread each)."""
     return collect_episode(
-        driver, scene, seed, LoopSettings(duration, {}, f"dir:{planner_dir}", None, 1), config
+        driver,
+        scene,
+        seed,
+        LoopSettings(
+            duration, {}, PlannerSource(model_dir=Path(planner_dir)) if planner_dir else None, None, 1
+        ),
+        config,
     )

@@ -15,7 +15,7 @@ import torch.distributed as dist
 
 from vadv2.contract.config import VADv2Config
 
-from .data.dataset import DemoSplit, compute_targets
+from .data.dataset import DemoSplit, compute_labels
 from .vocabulary import build_vocabulary, discretization_error, load_vocabulary, save_vocabulary
 
 log = logging.getLogger("vadv2.train")
@@ -55,32 +55,32 @@ def prepare_vocabulary(args, config: VADv2Config, train: DemoSplit, out: Path) -
     return vocab
 
 
-def prepare_targets(split: DemoSplit, vocab: np.ndarray, path: Path, workers: int) -> dict[str, np.ndarray]:
+def prepare_labels(split: DemoSplit, vocab: np.ndarray, path: Path, workers: int) -> dict[str, np.ndarray]:
     key = hashlib.sha256(vocab.tobytes() + split.arrays["trajectory"].tobytes()).hexdigest()[:16]
     if path.exists():
         with np.load(path) as cached:
             if str(cached["key"]) == key:
                 return {k: cached[k] for k in ("target_index", "conflict_bits")}
     start = time.perf_counter()
-    targets = compute_targets(split, vocab, workers)
-    np.savez(path, key=key, **targets)
+    labels = compute_labels(split, vocab, workers)
+    np.savez(path, key=key, **labels)
     log.info("conflict labels for %d samples in %.0f s -> %s", len(split), time.perf_counter() - start, path)
-    return targets
+    return labels
 
 
 def build_labels(
     args, config: VADv2Config, train: DemoSplit, val: DemoSplit, out: Path, rank: int, world: int
 ):
-    """(vocabulary, train targets, val targets). Rank 0 builds the vocabulary and labels; the
+    """(vocabulary, train labels, val labels). Rank 0 builds the vocabulary and labels; the
     others wait and read the cached files."""
     if rank == 0:
         vocab = prepare_vocabulary(args, config, train, out)
-        train_targets = prepare_targets(train, vocab, out / "targets-train.npz", workers=os.cpu_count() or 1)
-        val_targets = prepare_targets(val, vocab, out / "targets-val.npz", workers=os.cpu_count() or 1)
+        train_labels = prepare_labels(train, vocab, out / "labels-train.npz", workers=os.cpu_count() or 1)
+        val_labels = prepare_labels(val, vocab, out / "labels-val.npz", workers=os.cpu_count() or 1)
     if world > 1:
         dist.barrier()
     if rank != 0:
         vocab = load_vocabulary(out / "vocabulary.npy")[0]
-        train_targets = prepare_targets(train, vocab, out / "targets-train.npz", 1)
-        val_targets = prepare_targets(val, vocab, out / "targets-val.npz", 1)
-    return vocab, train_targets, val_targets
+        train_labels = prepare_labels(train, vocab, out / "labels-train.npz", 1)
+        val_labels = prepare_labels(val, vocab, out / "labels-val.npz", 1)
+    return vocab, train_labels, val_labels

@@ -12,7 +12,7 @@ from scipy.optimize import linear_sum_assignment
 
 from vadv2.contract.config import VADv2Config
 
-from .model import PlannerOutput
+from .model import HeadOutput
 
 
 def distribution_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -153,7 +153,7 @@ def map_token_loss(pred: dict[str, torch.Tensor], target: dict[str, torch.Tensor
 
 def vadv2_loss(
     config: VADv2Config,
-    output: PlannerOutput,
+    output: HeadOutput,
     predictions: dict[str, torch.Tensor],
     batch: dict[str, torch.Tensor],
     local_target: torch.Tensor,

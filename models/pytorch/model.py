@@ -25,15 +25,18 @@ from .scene_tokens import SceneTokens
 
 
 @dataclass
-class PlannerOutput:
+class HeadOutput:
+    """The planning head's raw output, before ranking (the ranked answer the service returns is a
+    `Plan`: the SDK's type, `PlanResponse` on the wire)."""
+
     # probabilistic: logits (B, N) over the scored trajectories; deterministic: None
     logits: torch.Tensor | None
     # deterministic: the regressed trajectory (B, T, 2); probabilistic: None
     trajectory: torch.Tensor | None
 
-    def float(self) -> PlannerOutput:
+    def float(self) -> HeadOutput:
         """fp32 copy (losses and metrics run in fp32 after a bf16 autocast forward)."""
-        return PlannerOutput(*(None if t is None else t.float() for t in (self.logits, self.trajectory)))
+        return HeadOutput(*(None if t is None else t.float() for t in (self.logits, self.trajectory)))
 
 
 class ProbabilisticPlanner(nn.Module):
@@ -64,12 +67,10 @@ class ProbabilisticPlanner(nn.Module):
         navi: torch.Tensor,
         ego_state: torch.Tensor,
         vocab_index: torch.Tensor | None = None,
-    ) -> PlannerOutput:
+    ) -> HeadOutput:
         """Scores the whole vocabulary, or the subset `vocab_index` (S,) during training."""
         trajectories = self.vocabulary if vocab_index is None else self.vocabulary[vocab_index]
-        return PlannerOutput(
-            self.score_tokens(self.planning_token(trajectories), scene, navi, ego_state), None
-        )
+        return HeadOutput(self.score_tokens(self.planning_token(trajectories), scene, navi, ego_state), None)
 
 
 class DeterministicPlanner(nn.Module):
@@ -94,11 +95,11 @@ class DeterministicPlanner(nn.Module):
         navi: torch.Tensor,
         ego_state: torch.Tensor,
         vocab_index: torch.Tensor | None = None,
-    ) -> PlannerOutput:
+    ) -> HeadOutput:
         b = scene.batch_size
         x = self.decoder(self.query.expand(b, -1, -1), scene).squeeze(1)  # (B, D)
         x = x + self.navi(navi) + self.ego_state(ego_state)
-        return PlannerOutput(None, self.regress(x).view(b, self.config.num_waypoints, 2))  # (B, T, 2)
+        return HeadOutput(None, self.regress(x).view(b, self.config.num_waypoints, 2))  # (B, T, 2)
 
 
 class VADv2(nn.Module):
@@ -125,7 +126,7 @@ class VADv2(nn.Module):
         navi: torch.Tensor,
         ego_state: torch.Tensor,
         vocab_index: torch.Tensor | None = None,
-    ) -> tuple[PlannerOutput, dict[str, torch.Tensor]]:
+    ) -> tuple[HeadOutput, dict[str, torch.Tensor]]:
         """images (B, history, H, W); navi (B, C) one-hot; ego_state (B, E).
         Returns the planner output and the scene-token predictions."""
         scene, predictions = self.scene_encoder(images)

@@ -278,7 +278,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"vadv2-train: error: {exc}", file=sys.stderr)  # noqa: T201
         return 2
     spec = FeatureSpec.from_config(config)
-    vocab, train_targets, val_targets = build_labels(args, config, train, val, out, rank, world)
+    vocab, train_labels, val_labels = build_labels(args, config, train, val, out, rank, world)
 
     torch.manual_seed(args.seed)
     model = VADv2(config, torch.from_numpy(vocab))
@@ -302,8 +302,8 @@ def main(argv: list[str] | None = None) -> int:
         log.info("resumed at epoch %d, step %d", start_epoch, step)
     ddp = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
 
-    make_train = BatchMaker(train, train_targets, spec, config.vocab_size)
-    make_val = BatchMaker(val, val_targets, spec, config.vocab_size)
+    make_train = BatchMaker(train, train_labels, spec, config.vocab_size)
+    make_val = BatchMaker(val, val_labels, spec, config.vocab_size)
     val_index = np.random.default_rng(0).permutation(len(val))[: args.val_samples]
     generator = torch.Generator().manual_seed(args.seed + 1000 * rank)
     log.info(

@@ -5,7 +5,8 @@ import pytest
 
 from vadv2.contract.config import VADv2Config
 from vadv2.evaluation.closed_loop import control, scoring
-from vadv2.evaluation.closed_loop.episode import POLICIES, SEED_BASE
+from vadv2.evaluation.closed_loop.episode import POLICIES, SEED_BASE, PlannerSource
+from vadv2.evaluation.closed_loop.planners import local_plan
 from vadv2.evaluation.evaluate import main as evaluate
 from vadv2.models.data.highway import to_ego
 
@@ -19,6 +20,22 @@ def _ego_on_empty_road(speed: float):
     ego.speed = speed
     ego.scoring = True
     return env, ego
+
+
+def test_planner_source_is_a_url_or_a_model_directory():
+    assert str(PlannerSource(url="http://127.0.0.1:8000")) == "url http://127.0.0.1:8000"
+    for both_or_neither in ({}, {"url": "http://x", "model_dir": "m"}):
+        with pytest.raises(ValueError, match="a url or a model directory"):
+            PlannerSource(**both_or_neither)
+
+
+def test_local_plan_is_an_sdk_plan_that_drives():
+    traj = np.zeros((2, 6, 2), np.float32)
+    plan = local_plan(traj, np.array([0.7, 0.3]), "oracle", 0.5)
+    assert plan.use_learned and np.array_equal(plan.learned_trajectory(), traj[0])
+    assert plan.times.tolist() == [0.5, 1.0, 1.5, 2.0, 2.5, 3.0]
+    assert plan.confidence.top1 == pytest.approx(0.7) and plan.confidence.margin == pytest.approx(0.4)
+    assert plan.sources == ["oracle", "oracle"]
 
 
 def test_plan_to_world_inverts_the_ego_frame():

@@ -296,7 +296,7 @@ def test_encode_confidence_and_learned_decision(info, job_with_candidates):
     assert resp.confidence.margin == pytest.approx(0.1, abs=1e-6)
     entropy = -(probs * np.log(probs)).sum() / math.log(N + 2)
     assert resp.confidence.normalized_entropy == pytest.approx(entropy, rel=1e-5)
-    assert resp.decision.planner == "learned" and resp.decision.threshold == 0.15
+    assert resp.decision.use == "learned" and resp.decision.threshold == 0.15
     assert resp.decision.reason == "top-1 probability 0.3000 >= threshold 0.1500"
 
 
@@ -305,7 +305,7 @@ def test_encode_falls_back_below_the_threshold(info, settings):
     vocab = np.full(N, 0.7 / (N - 1))
     vocab[5] = 0.3
     resp = encode(job, outputs(vocab, []), info, started=50.0)
-    assert resp.decision.planner == "fallback" and resp.decision.threshold == 0.4
+    assert resp.decision.use == "fallback" and resp.decision.threshold == 0.4
     assert resp.decision.reason == "top-1 probability 0.3000 < threshold 0.4000"
     # The ranking is still returned: the fallback planner may use it.
     assert resp.trajectories[0].index == 5 and len(resp.trajectories) == 5
@@ -316,7 +316,7 @@ def test_encode_threshold_is_inclusive(info, settings):
     vocab = np.full(N, 0.75 / (N - 1))
     vocab[0] = 0.25
     resp = encode(job, outputs(vocab, []), info, started=50.0)
-    assert resp.confidence.top1 == 0.25 and resp.decision.planner == "learned"
+    assert resp.confidence.top1 == 0.25 and resp.decision.use == "learned"
 
 
 def test_encode_top_k_beyond_n_plus_k_returns_everything_once(info, tmp_path):

@@ -53,7 +53,7 @@ def test_plan_from_encoded_scene(live_server, info):
     assert 0 <= body["confidence"]["normalized_entropy"] <= 1
     wp = body["trajectories"][0]["waypoints"]
     assert [w["t"] for w in wp] == [0.5, 1.0, 1.5, 2.0, 2.5, 3.0]
-    assert body["decision"]["planner"] in ("learned", "fallback") and body["model"]["checksum"]
+    assert body["decision"]["use"] in ("learned", "fallback") and body["model"]["checksum"]
     assert body["timings"]["total_ms"] > 0 and body["timings"]["encoder_ms"] == 0
 
 

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from vadv2.contract.config import VADv2Config
 
-from .episode import POLICIES, SEED_BASE, LoopSettings, episode_job, run_episode
+from .episode import POLICIES, SEED_BASE, LoopSettings, PlannerSource, episode_job, run_episode
 from .report import GIF_VIEW, markdown, plot, write_gif
 from .scoring import recommend_threshold, summarize, targets
 
@@ -41,11 +41,11 @@ def run(args) -> int:
         return 2
     thresholds = [float(t) for t in args.thresholds.split(",")] if args.thresholds else []
     if args.url:
-        planner = f"url:{args.url}"
+        source = PlannerSource(url=args.url)
     else:
         from vadv2.service.settings import default_model_dir
 
-        planner = f"dir:{args.model_dir or default_model_dir()}"
+        source = PlannerSource(model_dir=Path(args.model_dir or default_model_dir()))
     if not 0 <= args.gif_episode < args.episodes:
         print(f"vadv2-eval: error: --gif-episode must be below --episodes ({args.episodes})", file=sys.stderr)
         return 2
@@ -59,7 +59,7 @@ def run(args) -> int:
         from vadv2.service.settings import Settings
 
         threshold = Settings.model_fields["confidence_threshold"].default
-    settings = LoopSettings(args.duration, env_config, planner, args.baseline, args.threads)
+    settings = LoopSettings(args.duration, env_config, source, args.baseline, args.threads)
     base = SEED_BASE[args.split] if args.seed is None else args.seed
     scenes = args.env.split(",")
     seeds = [(scenes[i % len(scenes)], base + i) for i in range(args.episodes)]
@@ -103,7 +103,7 @@ def run(args) -> int:
         "scenes": scenes,
         "env_config": env_config,
         "duration_s": args.duration,
-        "planner": planner,
+        "planner": str(source),
         "baseline": args.baseline,
         "threshold": threshold,
         "wall_s": round(time.time() - start, 1),

@@ -11,7 +11,7 @@ import numpy as np
 from vadv2.contract.config import VADv2Config
 
 from .control import Perturber, loop_ego_class, plan_to_world
-from .planners import CheckpointPlanner, ModelDirPlanner, Proposal, ServicePlanner
+from .planners import CheckpointPlanner, ModelDirPlanner, ServicePlanner, local_plan
 from .report import snapshot_frame
 
 POLICIES = ("expert", "oracle", "deterministic", "vadv2", "vadv2-switch", "vadv2-filter")
@@ -54,11 +54,27 @@ def comfort(trace: list[tuple[float, float, float]]) -> tuple[float, float, floa
     return float(np.abs(jerk).mean()), float(np.abs(lat).mean()), float(np.percentile(np.abs(lat), 95))
 
 
+@dataclass(frozen=True)
+class PlannerSource:
+    """Where the learned planner runs: a vadv2-serve at `url` (through the SDK), or the exported
+    `model_dir` in this process (the service's engine and pipeline, no HTTP)."""
+
+    url: str | None = None
+    model_dir: Path | None = None
+
+    def __post_init__(self):
+        if (self.url is None) == (self.model_dir is None):
+            raise ValueError("a planner source is a url or a model directory, not both or neither")
+
+    def __str__(self) -> str:
+        return f"url {self.url}" if self.url is not None else f"model directory {self.model_dir}"
+
+
 @dataclass
 class LoopSettings:
     duration: float
     env_config: dict
-    planner: str  # "url:<URL>" or "dir:<model dir>"
+    source: PlannerSource | None  # None where no learned planner drives (expert, oracle, DART)
     baseline: str | None
     threads: int
 
@@ -74,10 +90,12 @@ def get_planner(policy: str, settings: LoopSettings):
             if not settings.baseline:
                 raise ValueError("the deterministic policy needs --baseline CHECKPOINT")
             _PLANNERS[key] = CheckpointPlanner(Path(settings.baseline), settings.threads)
-        elif settings.planner.startswith("url:"):
-            _PLANNERS[key] = ServicePlanner(settings.planner[4:])
+        elif settings.source is None:
+            raise ValueError(f"the {policy} policy needs a planner: --url or --model-dir")
+        elif settings.source.url is not None:
+            _PLANNERS[key] = ServicePlanner(settings.source.url)
         else:
-            _PLANNERS[key] = ModelDirPlanner(Path(settings.planner[4:]), settings.threads)
+            _PLANNERS[key] = ModelDirPlanner(settings.source.model_dir, settings.threads)
     return _PLANNERS[key]
 
 
@@ -91,7 +109,7 @@ def run_episode(
     recorder: list | None = None,
     labeller=None,
 ) -> Episode:
-    """One episode. With `recorder`, each planning step's rendered frame and proposals are appended.
+    """One episode. With `recorder`, each planning step's rendered frame and plan are appended.
     With `labeller`, it is called at every planning step before the car moves, as
     labeller(env, frames, oracle) with the frames so far and the oracle's `expert_plan` from the
     current state (the DAgger collector records visited states this way)."""
@@ -113,37 +131,38 @@ def run_episode(
     while not done:
         base.enable_auto_render = False
         frames.append(hw.frames_to_sensor(base.observation_type.obs)[-1].copy())
-        proposal = None
+        plan, latency_ms = None, 0.0
         ego.scoring = len(frames) >= config.image_history
         if ego.scoring and (labeller is not None or policy in ("oracle", "dart")):
             start = time.perf_counter()
             oracle = hw.expert_plan(env, config.num_waypoints, config.dt)
-            oracle_ms = (time.perf_counter() - start) * 1000.0
+            latency_ms = (time.perf_counter() - start) * 1000.0
             if labeller is not None:
                 labeller(env, frames, oracle)
             if policy != "expert" and planner is None:
-                plan = oracle[0] if perturb is None else perturb(oracle[0])
-                proposal = Proposal(plan[None], np.ones(1, np.float32), 1.0, False, oracle_ms)
+                trajectory = oracle[0] if perturb is None else perturb(oracle[0])
+                plan = local_plan(trajectory[None], np.ones(1, np.float32), policy, config.dt)
         if planner is not None and ego.scoring:
-            proposal = planner.plan(
+            start = time.perf_counter()
+            plan = planner.plan(
                 np.stack(frames[-config.image_history :]),
                 hw.ego_state(ego),
                 0,  # 0: follow_lane
                 threshold if policy == "vadv2-switch" else 0.0,
                 policy == "vadv2-filter",
             )
-        if proposal is not None:
+            latency_ms = (time.perf_counter() - start) * 1000.0
+        if plan is not None:
             steps += 1
-            fallbacks += proposal.fallback
-            latency.append(proposal.latency_ms)
-            learned = not proposal.fallback
+            fallbacks += not plan.use_learned
+            latency.append(latency_ms)
             ego.follow(
-                plan_to_world(proposal.trajectories[0], ego.position, ego.heading, config.dt)
-                if learned
+                plan_to_world(plan.trajectories[0], ego.position, ego.heading, config.dt)
+                if plan.use_learned
                 else None
             )
         if recorder is not None:
-            recorder.append(snapshot_frame(env, ego, proposal, config.dt))
+            recorder.append(snapshot_frame(env, ego, plan, latency_ms, config.dt))
         _, _, terminated, truncated, _ = env.step(None)
         # merge-v0 has no step cap and ignores `duration`: the loop enforces it for every env.
         done = terminated or truncated or ego.crashed or ego.clock >= settings.duration - 1e-6

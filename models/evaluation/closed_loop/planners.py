@@ -1,33 +1,36 @@
-"""The planners a closed-loop episode can call; each answers a `Proposal` per planning step."""
+"""The planners a closed-loop episode can call. Every one answers with the SDK's `Plan`, the one
+type of a ranked answer that the service's clients consume, so the episode reads one kind."""
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from vadv2_client import Plan
+from vadv2_client import Confidence, Plan
 
 TOP_K = 5
 
 
-@dataclass
-class Proposal:
-    """One planning step's answer. trajectories (K, T, 2): ego frame at planning time, ranked."""
-
-    trajectories: np.ndarray
-    probabilities: np.ndarray
-    confidence: float  # top-1 probability of the full distribution (1 for the deterministic planner)
-    fallback: bool  # hand this step to the rule-based planner
-    latency_ms: float
-
-
-def proposal_from_plan(plan: Plan, latency_ms: float) -> Proposal:
-    """The SDK's `Plan` (the one parser of a /plan answer) -> Proposal; the service and the
-    in-process path share it."""
-    return Proposal(
-        plan.trajectories, plan.probabilities, plan.confidence.top1, not plan.use_learned, latency_ms
+def local_plan(trajectories: np.ndarray, probabilities: np.ndarray, source: str, dt: float) -> Plan:
+    """A `Plan` made in this process without the service (the oracle, DART, the deterministic
+    checkpoint): trajectories (K, T, 2) ranked, probabilities (K,). It always drives (these
+    sources have no switching), and its confidence is its top-1 probability."""
+    p = np.asarray(probabilities, np.float32)
+    margin = float(p[0] - p[1]) if len(p) > 1 else float(p[0])
+    return Plan(
+        request_id="",
+        trajectories=np.asarray(trajectories, np.float32),
+        times=(np.arange(trajectories.shape[1], dtype=np.float32) + 1) * dt,
+        probabilities=p,
+        sources=[source] * len(p),
+        indices=np.full(len(p), -1),
+        confidence=Confidence(top1=float(p[0]), margin=margin, normalized_entropy=0.0),
+        decision="learned",
+        threshold=0.0,
+        reason=source,
+        model={"name": source},
+        timings={},
     )
 
 
@@ -39,9 +42,8 @@ class ServicePlanner:
 
         self.client = PlannerClient(url, timeout=30.0)
 
-    def plan(self, images, ego_state, navi, threshold: float, rule_filter: bool) -> Proposal:
-        start = time.perf_counter()
-        plan = self.client.plan_images(
+    def plan(self, images, ego_state, navi, threshold: float, rule_filter: bool) -> Plan:
+        return self.client.plan_images(
             images,
             [float(v) for v in ego_state],
             navi,
@@ -49,7 +51,6 @@ class ServicePlanner:
             confidence_threshold=threshold,
             rule_filter=rule_filter,
         )
-        return proposal_from_plan(plan, (time.perf_counter() - start) * 1000.0)
 
 
 class ModelDirPlanner:
@@ -63,11 +64,10 @@ class ModelDirPlanner:
         self.engine = Engine(Path(model_dir), threads)
         self.engine.warm_up(1)
 
-    def plan(self, images, ego_state, navi, threshold: float, rule_filter: bool) -> Proposal:
+    def plan(self, images, ego_state, navi, threshold: float, rule_filter: bool) -> Plan:
         from vadv2.service.pipeline import decode, encode, run_batch
         from vadv2.service.protocol import PlanRequest
 
-        start = time.perf_counter()
         req = PlanRequest(
             navi=navi,
             ego_state=[float(v) for v in ego_state],
@@ -77,8 +77,7 @@ class ModelDirPlanner:
         )
         job = decode(req, {"images": images}, self.engine.info, self.settings, time.monotonic())
         row = run_batch(self.engine, [job])[0]
-        plan = Plan.from_response(encode(job, row, self.engine.info, time.monotonic()).model_dump())
-        return proposal_from_plan(plan, (time.perf_counter() - start) * 1000.0)
+        return Plan.from_response(encode(job, row, self.engine.info, time.monotonic()).model_dump())
 
 
 class CheckpointPlanner:
@@ -94,17 +93,13 @@ class CheckpointPlanner:
         self.model = load_checkpoint(checkpoint)[0].float().eval()
         self.spec = FeatureSpec.from_config(self.model.config)
 
-    def plan(self, images, ego_state, navi, threshold: float, rule_filter: bool) -> Proposal:
+    def plan(self, images, ego_state, navi, threshold: float, rule_filter: bool) -> Plan:
         import torch
 
         if rule_filter:
             raise ValueError("the rule filter runs in the service: use --model-dir or --url for vadv2-filter")
-        start = time.perf_counter()
         f = self.spec.build_batch(images[None], np.array([navi]), np.asarray(ego_state, np.float32)[None])
         trajs, probs = self.model.plan(
             *(torch.from_numpy(f[k]) for k in ("images", "navi", "ego_state")), top_k=TOP_K
         )
-        p = probs[0].numpy()
-        return Proposal(
-            trajs[0].numpy(), p, float(p[0]), float(p[0]) < threshold, (time.perf_counter() - start) * 1000.0
-        )
+        return local_plan(trajs[0].numpy(), probs[0].numpy(), "checkpoint", self.model.config.dt)

@@ -5,24 +5,24 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from vadv2_client import Plan
 
 from .control import plan_to_world
-from .planners import Proposal
 from .scoring import MAX_FALLBACK
 
 GIF_VIEW = {"screen_width": 720, "screen_height": 160, "scaling": 4.5, "centering_position": [0.2, 0.5]}
 
 
-def snapshot_frame(env, ego, proposal: Proposal | None, dt: float) -> dict:
-    """The rendered frame and the proposals in its pixels, for the GIF."""
+def snapshot_frame(env, ego, plan: Plan | None, latency_ms: float, dt: float) -> dict:
+    """The rendered frame and the plan's ranked trajectories in its pixels, for the GIF."""
     frame = env.render()
     surface = env.unwrapped.viewer.sim_surface
     lines = []
-    if proposal is not None:
-        for traj, p in zip(proposal.trajectories, proposal.probabilities, strict=True):
+    if plan is not None:
+        for traj, p in zip(plan.trajectories, plan.probabilities, strict=True):
             world = plan_to_world(traj, ego.position, ego.heading, dt)[:, 1:]
             lines.append(([surface.pos2pix(x, y) for x, y in world], float(p)))
-    return {"frame": frame, "lines": lines, "t": ego.clock, "proposal": proposal}
+    return {"frame": frame, "lines": lines, "t": ego.clock, "plan": plan, "latency_ms": latency_ms}
 
 
 def write_gif(path: Path, snapshots: list[dict], title: str) -> None:
@@ -32,17 +32,17 @@ def write_gif(path: Path, snapshots: list[dict], title: str) -> None:
     for snap in snapshots:
         img = Image.fromarray(snap["frame"]).convert("RGB")
         draw = ImageDraw.Draw(img)
-        prop = snap["proposal"]
+        plan = snap["plan"]
         top = max((p for _, p in snap["lines"]), default=1.0)
         for rank, (pix, p) in reversed(list(enumerate(snap["lines"]))):
             shade = int(255 * (1 - p / top)) if top > 0 else 255
             colour, width = ((230, 30, 30), 3) if rank == 0 else ((shade, shade, 255), 2)
             draw.line(pix, fill=colour, width=width)
-        if prop is None:
+        if plan is None:
             label = "expert warm-up (sensor history filling)"
         else:
-            who = "rule-based (fallback)" if prop.fallback else "learned"
-            label = f"top-1 p={prop.confidence:.2f}  {who}  planner {prop.latency_ms:.0f} ms"
+            who = "learned" if plan.use_learned else "rule-based (fallback)"
+            label = f"top-1 p={plan.confidence.top1:.2f}  {who}  planner {snap['latency_ms']:.0f} ms"
         draw.rectangle([0, 0, img.width, 14], fill=(0, 0, 0))
         draw.text((4, 1), f"{title}  t={snap['t']:4.1f}s  {label}", fill=(255, 255, 255))
         images.append(img.quantize(colors=64))

@@ -75,7 +75,7 @@ def _labels_chunk(vocabulary: np.ndarray, arrays: dict[str, np.ndarray]) -> np.n
     return out
 
 
-def compute_targets(split: DemoSplit, vocabulary: np.ndarray, workers: int = 2) -> dict[str, np.ndarray]:
+def compute_labels(split: DemoSplit, vocabulary: np.ndarray, workers: int = 2) -> dict[str, np.ndarray]:
     """Best-match index (S,) and conflict labels packed as bits (S, ceil(N/8)) for a split."""
     target_index = best_match(split.arrays["trajectory"], vocabulary)
     chunks = np.array_split(np.arange(len(split)), max(workers * 8, 1))
@@ -92,8 +92,8 @@ class BatchMaker:
     """Cuts torch batches from a split; the feature builder checks and encodes the inputs exactly
     as the service does."""
 
-    def __init__(self, split: DemoSplit, targets: dict[str, np.ndarray], spec: FeatureSpec, vocab_size: int):
-        self.split, self.targets, self.spec, self.vocab_size = split, targets, spec, vocab_size
+    def __init__(self, split: DemoSplit, labels: dict[str, np.ndarray], spec: FeatureSpec, vocab_size: int):
+        self.split, self.labels, self.spec, self.vocab_size = split, labels, spec, vocab_size
 
     def __call__(self, index: np.ndarray) -> dict:
         import torch
@@ -101,9 +101,9 @@ class BatchMaker:
         a = self.split.arrays
         features = self.spec.build_batch(self.split.images(index, self.spec.image_history), a["navi"][index], a["ego_state"][index])
         batch = {k: torch.from_numpy(v) for k, v in features.items()}
-        conflict = np.unpackbits(self.targets["conflict_bits"][index], axis=1, count=self.vocab_size).astype(bool)
+        conflict = np.unpackbits(self.labels["conflict_bits"][index], axis=1, count=self.vocab_size).astype(bool)
         batch.update(
-            target_index=torch.from_numpy(self.targets["target_index"][index]),
+            target_index=torch.from_numpy(self.labels["target_index"][index]),
             target_trajectory=torch.from_numpy(a["trajectory"][index]),
             conflict=torch.from_numpy(conflict),
         )
