@@ -265,13 +265,15 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
         await asyncio.to_thread(state.batcher.drain, 30.0)
         await asyncio.to_thread(state.decoder.close)
 
-    # docs_url=None: add_docs serves /docs from local files (FastAPI's loads from a CDN).
+    # docs_url=None: add_docs serves /docs from local files (FastAPI's loads from a CDN). ReDoc
+    # is off: no installed package bundles its script, so FastAPI's /redoc is blank offline.
     app = FastAPI(
         title="vadv2-serve",
         version="0.1.0",
         lifespan=lifespan,
         responses=ERRORS,
         docs_url=None,
+        redoc_url=None,
         description="VADv2 probabilistic planning over onnxruntime. Frames: ego, x forward, y left, metres, seconds.",
     )
     app.state.vadv2 = state

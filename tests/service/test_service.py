@@ -279,6 +279,8 @@ def test_docs_load_swagger_ui_from_the_service_itself(live_server):
     bundle = httpx.get(live_server.url + next(u for u in urls if u.endswith(".js")))
     assert bundle.status_code == 200 and "SwaggerUIBundle" in bundle.text
     assert "isOAS31" in bundle.text  # Swagger UI 5: renders the OpenAPI 3.1 document FastAPI writes
+    # No page that would load its script from a CDN: ReDoc is not served.
+    assert httpx.get(live_server.url + "/redoc").status_code == 404
 
 
 def test_overload_gets_429_with_retry_after_and_deadlines_504(tiny_model_dir):
