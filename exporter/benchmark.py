@@ -1,4 +1,4 @@
-"""Planner latency: PyTorch eager vs onnxruntime fp32 vs int8, and FLOP utilisation against this
+"""Planner latency: PyTorch eager vs onnxruntime fp32, int8 and int8_rerank, and FLOP utilisation against this
 machine's measured matmul peak. A benchmark, not a test: it prints a table (and --json).
 
     python -m vadv2.exporter.benchmark MODEL_DIR CHECKPOINT [--threads 2] [--runs 30]
@@ -24,6 +24,7 @@ from onnx import TensorProto, helper
 from torch.utils.flop_counter import FlopCounterMode
 
 from vadv2.contract.manifest import Manifest
+from vadv2.contract.rerank import RerankedPlanner
 from vadv2.contract.sessions import cpu_session
 from vadv2.models.checkpoint import load_checkpoint
 from vadv2.models.scene_tokens import SceneTokens
@@ -95,15 +96,25 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     model_dir = Path(args.model_dir)
     manifest = Manifest.load(model_dir)
+    parity = manifest.parity
     model, _ = load_checkpoint(args.checkpoint)
     planner = model.planner
     with torch.no_grad():
         vocab_tokens = planner.planning_token(planner.vocabulary)
     with tempfile.TemporaryDirectory() as tmp:
         peak = matmul_peak_gflops(args.threads, Path(tmp), args.runs)
-    engines = {"onnxruntime fp32": manifest.path_of("planner")}
+    engines = {"onnxruntime fp32": lambda: cpu_session(model_dir / manifest.path_of("planner"), args.threads)}
     if "planner_int8" in manifest.files:
-        engines["onnxruntime int8"] = manifest.path_of("planner_int8")
+        int8_path = model_dir / manifest.path_of("planner_int8")
+        engines["onnxruntime int8"] = lambda: cpu_session(int8_path, args.threads)
+    if "rerank" in manifest.files:
+        vocabulary = np.load(model_dir / manifest.files["vocabulary"].path)
+        engines["int8_rerank"] = lambda: RerankedPlanner(
+            cpu_session(int8_path, args.threads),
+            cpu_session(model_dir / manifest.path_of("rerank"), args.threads),
+            vocabulary,
+            parity.rerank_k,
+        )
     rows = []
     for b in (1, 8):
         feeds, scene, navi, ego = planner_feeds(model, b)
@@ -113,8 +124,8 @@ def main(argv: list[str] | None = None) -> int:
         with torch.no_grad():
             eager = median_ms(lambda scene=scene, navi=navi, ego=ego: planner(scene, navi, ego), args.runs)
         rows.append({"engine": "PyTorch eager", "batch": b, "median_ms": eager, "gflop": flops / 1e9})
-        for name, path in engines.items():
-            sess = cpu_session(model_dir / path, args.threads)
+        for name, make in engines.items():
+            sess = make()
             ms = median_ms(lambda sess=sess, feeds=feeds: sess.run(None, feeds), args.runs)
             rows.append({"engine": name, "batch": b, "median_ms": ms, "gflop": flops / 1e9})
     for r in rows:
@@ -126,8 +137,7 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"{r['engine']:<18} {r['batch']:>5} {r['median_ms']:>10.2f} {r['gflop']:>7.2f} {r['gflops']:>8.0f} {r['of_fp32_peak']:>8.1%}"
         )  # noqa: T201
-    parity = manifest.parity
-    for key in ("planner_fp32", "planner_int8"):
+    for key in ("planner_fp32", "planner_int8", "planner_int8_rerank"):
         q = getattr(parity, key)
         if q is not None:
             gate = "; ".join(q.gate_failures()) or "passes"

@@ -23,14 +23,15 @@ import torch
 
 from vadv2.contract.manifest import (
     DEFAULT_CONFIDENCE_THRESHOLD,
+    VARIANT_FILES,
     FileEntry,
     GraphSpec,
     Manifest,
     Parity,
-    PlannerParity,
     SourceCheckpoint,
     sha256_file,
 )
+from vadv2.contract.rerank import RERANK_K, RerankedPlanner
 from vadv2.contract.sessions import cpu_session
 from vadv2.models.checkpoint import CheckpointError, load_checkpoint
 from vadv2.models.model import VADv2
@@ -38,10 +39,12 @@ from vadv2.models.model import VADv2
 from .graphs import (
     EncoderGraph,
     PlannerGraph,
+    RerankGraph,
     encoder_inputs,
     encoder_outputs,
     planner_inputs,
     planner_outputs,
+    rerank_outputs,
 )
 from .parity import ParityError, encoder_parity, parity_inputs, planner_parity
 
@@ -138,11 +141,13 @@ def export(
     measured = {
         "source": "validation samples" if data else "seeded random scenes",
         "encoder": encoder_parity(model, target / "encoder.onnx", images),
-        "planner_fp32": planner_parity(model, target / "planner.onnx", *inputs, True, threshold),
+        "planner_fp32": planner_parity(
+            model, cpu_session(target / "planner.onnx"), "planner.onnx", *inputs, True, threshold
+        ),
     }
     files = {"planner": "planner.onnx", "encoder": "encoder.onnx", "vocabulary": "vocabulary.npy"}
     if int8:
-        measured["planner_int8"] = _gated_int8(model, target, inputs, threshold, force, files)
+        measured.update(_gated_variants(model, target, inputs, threshold, force, files))
     if optimize:
         for key in [k for k in files if k != "vocabulary"]:
             dst = files[key].replace(".onnx", ".opt.onnx")
@@ -182,26 +187,55 @@ def _write_graphs(model: VADv2, target: Path, inputs: tuple[np.ndarray, ...]) ->
     log.info("exported graphs in %.1f s", time.perf_counter() - start)
 
 
-def _gated_int8(
+def _gated_variants(
     model: VADv2, target: Path, inputs: tuple, threshold: float, force: bool, files: dict[str, str]
-) -> PlannerParity:
-    """Quantises the planner and keeps the file (adds it to `files`) only if it passes the gate."""
+) -> dict:
+    """Quantises the planner and exports the rerank graph, measures int8 and int8_rerank against
+    PyTorch, and keeps a variant's files (adds them to `files`) only if it passes the gate (or
+    with `force`). Returns the Parity fields: both variants' figures and the rerank size."""
     quantize_int8(target / "planner.onnx", target / "planner.int8.onnx")
-    figures = planner_parity(model, target / "planner.int8.onnx", *inputs, False, threshold)
-    failures = figures.gate_failures()
-    if not failures or force:
-        files["planner_int8"] = "planner.int8.onnx"
-        figures = figures.model_copy(update={"forced": bool(failures)})
-    else:
-        (target / "planner.int8.onnx").unlink()
-    log.log(
-        logging.WARNING if failures else logging.INFO,
-        "int8 planner: %s",
-        "passes the parity gate"
-        if not failures
-        else f"fails the parity gate ({'; '.join(failures)}): {'written anyway (--force)' if force else 'not written'}",
+    _write_rerank_graph(model, target, inputs)
+    int8 = cpu_session(target / "planner.int8.onnx")
+    variants = {
+        "int8": int8,
+        "int8_rerank": RerankedPlanner(
+            int8, cpu_session(target / "rerank.onnx"), model.vocabulary.numpy(), RERANK_K
+        ),
+    }
+    out, keep = {"rerank_k": RERANK_K}, set()
+    for variant, planner in variants.items():
+        figures = planner_parity(model, planner, variant, *inputs, False, threshold)
+        failures = figures.gate_failures()
+        if not failures or force:
+            keep.update(VARIANT_FILES[variant])
+            figures = figures.model_copy(update={"forced": bool(failures)})
+        out[f"planner_{variant}"] = figures
+        log.log(
+            logging.WARNING if failures else logging.INFO,
+            "%s planner: %s",
+            variant,
+            "passes the parity gate"
+            if not failures
+            else f"fails the parity gate ({'; '.join(failures)}): {'written anyway (--force)' if force else 'not written'}",
+        )
+    for key, name in (("planner_int8", "planner.int8.onnx"), ("rerank", "rerank.onnx")):
+        if key in keep:
+            files[key] = name
+        else:
+            (target / name).unlink()
+    return out
+
+
+def _write_rerank_graph(model: VADv2, target: Path, inputs: tuple[np.ndarray, ...]) -> None:
+    """rerank.onnx: the planner on the given trajectories only, traced on two parity samples."""
+    images, navi, ego, candidates = inputs
+    with torch.no_grad():
+        scene, _ = model.scene_encoder(torch.from_numpy(images[:2]))
+    example = [t for g in model.config.active_groups for t in (scene.tokens[g.name], scene.masks[g.name])]
+    example += [torch.from_numpy(a[:2]) for a in (navi, ego, candidates)]
+    export_graph(
+        RerankGraph(model), tuple(example), planner_inputs(model), rerank_outputs(), target / "rerank.onnx"
     )
-    return figures
 
 
 def _write_manifest(

@@ -165,6 +165,29 @@ class PlannerGraph(nn.Module):
         return logits, probs[:, :n], cand_logits, probs[:, n:]
 
 
+class RerankGraph(nn.Module):
+    """The planner's decoder and score head on the given trajectories only (no vocabulary): the
+    exact fp32 rescoring step of the int8_rerank variant (vadv2.contract.rerank). Same inputs as
+    planner.onnx; the output is one logit per trajectory in `candidates`."""
+
+    def __init__(self, model: VADv2):
+        super().__init__()
+        self.planner = model.planner
+        self.groups = [g.name for g in model.config.active_groups]
+
+    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        g = len(self.groups)
+        tokens = dict(zip(self.groups, inputs[0 : 2 * g : 2], strict=True))
+        masks = dict(zip(self.groups, inputs[1 : 2 * g : 2], strict=True))
+        navi, ego_state, candidates = inputs[2 * g :]
+        scene = SceneTokens(tokens, masks)
+        return self.planner.score_tokens(self.planner.planning_token(candidates), scene, navi, ego_state)
+
+
+def rerank_outputs() -> list[dict]:
+    return [{"name": "logits", "shape": ["B", "K"], "dtype": "float32", "units": "score per trajectory"}]
+
+
 class EncoderGraph(nn.Module):
     def __init__(self, model: VADv2):
         super().__init__()

@@ -69,7 +69,8 @@ def _softmax(x: np.ndarray) -> np.ndarray:
 
 def planner_parity(
     model: VADv2,
-    path: Path,
+    planner,
+    name: str,
     images: np.ndarray,
     navi: np.ndarray,
     ego: np.ndarray,
@@ -77,26 +78,24 @@ def planner_parity(
     require_top1: bool,
     threshold: float = DEFAULT_CONFIDENCE_THRESHOLD,
 ) -> PlannerParity:
-    """Scores the vocabulary and the candidates with PyTorch and with the graph at `path` from the
+    """Scores the vocabulary and the candidates with PyTorch and with `planner` (an onnxruntime
+    session of a planner graph, or anything with its `run` and outputs, e.g. RerankedPlanner) from the
     same (PyTorch) scene tokens: logit differences, plain and near-tie-aware top-1 agreement, top-10
     overlap, the top-1 probability's change and the switching decisions it flips at `threshold`.
     Probabilities are over all N + K entries, as the service ranks them."""
-    sess = cpu_session(path)
     with torch.no_grad():
         scene, _ = model.scene_encoder(torch.from_numpy(images))
         nv, eg = torch.from_numpy(navi), torch.from_numpy(ego)
         ref = model.planner(scene, nv, eg).logits.numpy()
-        planner = model.planner
-        ref_cand = planner.score_tokens(
-            planner.planning_token(torch.from_numpy(candidates)), scene, nv, eg
-        ).numpy()
+        head = model.planner
+        ref_cand = head.score_tokens(head.planning_token(torch.from_numpy(candidates)), scene, nv, eg).numpy()
     feeds = {"navi": navi, "ego_state": ego, "candidates": candidates}
     for g in model.config.active_groups:
         feeds[f"{g.name}_tokens"] = scene.tokens[g.name].numpy()
         feeds[f"{g.name}_mask"] = scene.masks[g.name].numpy()
     # One scene at a time, as the service runs a request at max_batch_size 1: a dynamically
     # quantised graph scales activations per batch tensor, so a batched run would measure another thing.
-    runs = [sess.run(None, {k: v[i : i + 1] for k, v in feeds.items()}) for i in range(len(images))]
+    runs = [planner.run(None, {k: v[i : i + 1] for k, v in feeds.items()}) for i in range(len(images))]
     logits, cand_logits = (np.concatenate([r[j] for r in runs]) for j in (0, 2))
     p_ref = _softmax(np.concatenate([ref, ref_cand], axis=1).astype(np.float64))  # (S, N + K)
     p_var = _softmax(np.concatenate([logits, cand_logits], axis=1).astype(np.float64))
@@ -122,7 +121,7 @@ def planner_parity(
     )
     if require_top1 and result.top1_agreement < 1.0:
         raise ParityError(
-            f"{path.name}: top-1 agrees with PyTorch on only {result.top1_agreement:.1%} of {len(images)} samples "
+            f"{name}: top-1 agrees with PyTorch on only {result.top1_agreement:.1%} of {len(images)} samples "
             f"(max abs logit diff {result.max_abs_logit_diff:.2e}); refusing to write a model that plans differently"
         )
     return result

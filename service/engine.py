@@ -11,7 +11,8 @@ from pathlib import Path
 import numpy as np
 
 from vadv2.contract.features import FeatureSpec
-from vadv2.contract.manifest import Manifest, ManifestError
+from vadv2.contract.manifest import VARIANT_FILES, Manifest, ManifestError
+from vadv2.contract.rerank import RerankedPlanner
 from vadv2.contract.sessions import cpu_session
 
 log = logging.getLogger("vadv2.service")
@@ -81,25 +82,34 @@ class Engine:
         # Dynamic int8 quantises activations with one scale per batch tensor, so a request's scores
         # would move with its batch neighbours and its padding: the gate measured it alone.
         batched = max_batch_size > 1
-        if planner_variant == "auto":  # the fastest graph that passed its parity gate
-            planner_variant = "int8" if manifest.variant_problem("int8") is None and not batched else "fp32"
-        if planner_variant == "int8" and batched:
+        if planner_variant == "auto":  # the fastest graph that passed its parity gate, else fp32
+            passed = [v for v in ("int8", "int8_rerank") if manifest.variant_problem(v) is None]
+            planner_variant = passed[0] if passed and not batched else "fp32"
+        if planner_variant != "fp32" and batched:
             raise ModelDirError(
-                f"{model_dir}: the int8 planner's scores depend on the rest of its batch; "
+                f"{model_dir}: the {planner_variant} planner's scores depend on the rest of its batch; "
                 f"serve it with max_batch_size 1 (got {max_batch_size}) or serve fp32"
             )
         problem = manifest.variant_problem(planner_variant)
         if problem:
             raise ModelDirError(f"{model_dir}: {problem}; serve --planner-variant fp32")
         self.planner_variant = planner_variant
-        planner_key = "planner" if planner_variant == "fp32" else f"planner_{planner_variant}"
         try:
-            self.planner = cpu_session(model_dir / manifest.path_of(planner_key), threads)
-            self.encoder = cpu_session(model_dir / manifest.path_of("encoder"), threads)
+            sessions = {
+                key: cpu_session(model_dir / manifest.path_of(key), threads)
+                for key in (*VARIANT_FILES[planner_variant], "encoder")
+            }
         except Exception as exc:  # onnxruntime raises its own untyped errors for bad graphs
             raise ModelDirError(
                 f"{model_dir}: onnxruntime cannot load the graphs ({str(exc).splitlines()[0][:200]})"
             ) from None
+        self.encoder = sessions["encoder"]
+        if planner_variant == "int8_rerank":
+            self.planner = RerankedPlanner(
+                sessions["planner_int8"], sessions["rerank"], self.info.vocabulary, manifest.parity.rerank_k
+            )
+        else:
+            self.planner = sessions["planner" if planner_variant == "fp32" else "planner_int8"]
         self.encoder_outputs = [o.name for o in self.encoder.get_outputs()]
 
     def run_planner(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:

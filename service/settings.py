@@ -31,8 +31,8 @@ class Settings(BaseSettings):
     )
     planner_variant: str = Field(
         "auto",
-        pattern="^(auto|fp32|int8)$",
-        description="planner graph: fp32, int8 (refused unless it passed its parity gate at export), or auto: int8 where it passed, else fp32",
+        pattern="^(auto|fp32|int8|int8_rerank)$",
+        description="planner graph: fp32, int8, int8_rerank (int8 with its top entries rescored in fp32; both refused unless they passed their parity gate at export), or auto: the fastest that passed, else fp32",
     )
     threads: int = Field(0, ge=0, le=256, description="onnxruntime intra-op threads (0: all cores)")
     # 1, measured: the default planner at batch 8 takes 124 ms per sample against 82 ms at batch 1

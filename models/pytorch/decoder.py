@@ -44,8 +44,11 @@ class CrossAttention(nn.Module):
         valid = torch.cat([torch.ones_like(mask[:, :1]), mask], dim=1)  # (B, 1+M)
         q = self.q(x).view(*x.shape[:-2], n, h, dh).transpose(-2, -3)  # (B, H, N, dh) or (H, N, dh)
         k, v = self.kv(tokens).view(b, -1, 2, h, dh).permute(2, 0, 3, 1, 4)  # 2 x (B, H, 1+M, dh)
-        scores = q @ k.transpose(-1, -2) / math.sqrt(dh)  # (B, H, N, 1+M), broadcast over B if shared
-        scores = scores.masked_fill(~valid[:, None, None, :], float("-inf"))
+        # Padding as an additive bias of 0 / -inf built on the small (B, 1+M) mask: exactly a masked
+        # fill (x + 0 == x, x - inf == -inf), but the exported graph then adds over the large
+        # (B, H, N, 1+M) scores instead of a Where that also reads a broadcast condition there.
+        bias = torch.zeros_like(valid, dtype=q.dtype).masked_fill(~valid, float("-inf"))  # (B, 1+M)
+        scores = q @ k.transpose(-1, -2) / math.sqrt(dh) + bias[:, None, None, :]  # (B, H, N, 1+M)
         attn = scores.softmax(dim=-1) @ v  # (B, H, N, dh)
         return self.out(attn.transpose(1, 2).reshape(b, n, d))  # (B, N, D)
 

@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from vadv2.contract.manifest import Manifest, sha256_file
+from vadv2.contract.rerank import RERANK_K
 from vadv2.exporter.export import main as export_main
 from vadv2.models.checkpoint import load_checkpoint
 
@@ -160,8 +161,14 @@ def test_int8_is_written_only_where_it_passes_the_gate(tiny_checkpoint, tiny_dat
         == 0
     )
     manifest = Manifest.load(tmp_path / "vadv2" / "1")
-    figures = manifest.parity.planner_int8
-    failures = figures.gate_failures()
-    assert ("planner_int8" in manifest.files) == (not failures) and not figures.forced
-    assert (tmp_path / "vadv2" / "1" / "planner.int8.onnx").exists() == (not failures)
-    assert (manifest.variant_problem("int8") is None) == (not failures)
+    passed = {}
+    for variant in ("int8", "int8_rerank"):
+        figures = getattr(manifest.parity, f"planner_{variant}")
+        passed[variant] = not figures.gate_failures()
+        assert not figures.forced and (manifest.variant_problem(variant) is None) == passed[variant]
+    # The quantised planner is kept where either variant uses it, the rerank graph where int8_rerank passed.
+    assert ("planner_int8" in manifest.files) == (passed["int8"] or passed["int8_rerank"])
+    assert (tmp_path / "vadv2" / "1" / "planner.int8.onnx").exists() == ("planner_int8" in manifest.files)
+    assert ("rerank" in manifest.files) == passed["int8_rerank"]
+    assert (tmp_path / "vadv2" / "1" / "rerank.onnx").exists() == passed["int8_rerank"]
+    assert manifest.parity.rerank_k == RERANK_K
