@@ -24,7 +24,6 @@ from onnx import TensorProto, helper
 from torch.utils.flop_counter import FlopCounterMode
 
 from vadv2.contract.manifest import Manifest
-from vadv2.contract.rerank import RerankedPlanner
 from vadv2.contract.sessions import cpu_session
 from vadv2.models.checkpoint import load_checkpoint
 from vadv2.models.scene_tokens import SceneTokens
@@ -103,18 +102,10 @@ def main(argv: list[str] | None = None) -> int:
         vocab_tokens = planner.planning_token(planner.vocabulary)
     with tempfile.TemporaryDirectory() as tmp:
         peak = matmul_peak_gflops(args.threads, Path(tmp), args.runs)
-    engines = {"onnxruntime fp32": lambda: cpu_session(model_dir / manifest.path_of("planner"), args.threads)}
-    if "planner_int8" in manifest.files:
-        int8_path = model_dir / manifest.path_of("planner_int8")
-        engines["onnxruntime int8"] = lambda: cpu_session(int8_path, args.threads)
-    if "rerank" in manifest.files:
-        vocabulary = np.load(model_dir / manifest.files["vocabulary"].path)
-        engines["int8_rerank"] = lambda: RerankedPlanner(
-            cpu_session(int8_path, args.threads),
-            cpu_session(model_dir / manifest.path_of("rerank"), args.threads),
-            vocabulary,
-            parity.rerank_k,
-        )
+    engines = {"onnxruntime fp32": manifest.path_of("planner")}
+    for variant in ("int8", "int8_rerank"):
+        if f"planner_{variant}" in manifest.files:
+            engines[f"onnxruntime {variant}"] = manifest.path_of(f"planner_{variant}")
     rows = []
     for b in (1, 8):
         feeds, scene, navi, ego = planner_feeds(model, b)
@@ -124,8 +115,8 @@ def main(argv: list[str] | None = None) -> int:
         with torch.no_grad():
             eager = median_ms(lambda scene=scene, navi=navi, ego=ego: planner(scene, navi, ego), args.runs)
         rows.append({"engine": "PyTorch eager", "batch": b, "median_ms": eager, "gflop": flops / 1e9})
-        for name, make in engines.items():
-            sess = make()
+        for name, path in engines.items():
+            sess = cpu_session(model_dir / path, args.threads)
             ms = median_ms(lambda sess=sess, feeds=feeds: sess.run(None, feeds), args.runs)
             rows.append({"engine": name, "batch": b, "median_ms": ms, "gflop": flops / 1e9})
     for r in rows:

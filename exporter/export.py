@@ -6,6 +6,7 @@
     vocabulary.npy      (N, T, 2) float32, ego frame, metres
     manifest.json       config, I/O specs, checksums, versions, parity
     planner.int8.onnx   the dynamically quantised planner, where it passes the parity gate
+    planner.int8_rerank.onnx   int8 over the vocabulary, its top entries rescored in fp32, where it passes
     *.opt.onnx          with --optimize: onnxruntime-optimised graphs, saved offline
 """
 
@@ -23,7 +24,6 @@ import torch
 
 from vadv2.contract.manifest import (
     DEFAULT_CONFIDENCE_THRESHOLD,
-    VARIANT_FILES,
     FileEntry,
     GraphSpec,
     Manifest,
@@ -31,20 +31,19 @@ from vadv2.contract.manifest import (
     SourceCheckpoint,
     sha256_file,
 )
-from vadv2.contract.rerank import RERANK_K, RerankedPlanner
 from vadv2.contract.sessions import cpu_session
 from vadv2.models.checkpoint import CheckpointError, load_checkpoint
 from vadv2.models.model import VADv2
 
 from .graphs import (
+    RERANK_K,
     EncoderGraph,
     PlannerGraph,
-    RerankGraph,
+    RerankPlannerGraph,
     encoder_inputs,
     encoder_outputs,
     planner_inputs,
     planner_outputs,
-    rerank_outputs,
 )
 from .parity import ParityError, encoder_parity, parity_inputs, planner_parity
 
@@ -106,10 +105,58 @@ def optimize_offline(src: Path, dst: Path) -> None:
     cpu_session(src, level="extended", save_to=dst)
 
 
-def quantize_int8(src: Path, dst: Path) -> None:
+def quantize_int8(src: Path, dst: Path, nodes: list[str] | None = None) -> None:
+    """Dynamic int8 (weights per tensor, activations per run) of `nodes`, or of every MatMul/Gemm."""
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
-    quantize_dynamic(str(src), str(dst), weight_type=QuantType.QInt8)
+    quantize_dynamic(str(src), str(dst), weight_type=QuantType.QInt8, nodes_to_quantize=nodes)
+
+
+def quantize_first_pass(src: Path, dst: Path) -> None:
+    """Quantises RerankPlannerGraph's first pass only: the MatMul/Gemm nodes the TopK depends on
+    and the exact pass does not. The exporter deduplicates equal initializers, so the two passes
+    read the same weight tensors; the exact pass gets its own copies first, or quantising the
+    first pass's weights would change its too (measured: candidate logits off by 0.17)."""
+    import onnx
+
+    model = onnx.load(str(src))
+    graph = model.graph
+    producer = {o: n for n in graph.node for o in n.output}
+
+    def ancestors(starts, stop: str | None = None) -> set[str]:
+        seen, stack = set(), list(starts)
+        while stack:
+            node = stack.pop()
+            if node.name == stop:
+                continue
+            for name in node.input:
+                src_node = producer.get(name)
+                if src_node is not None and src_node.name not in seen:
+                    seen.add(src_node.name)
+                    stack.append(src_node)
+        return seen
+
+    topk = next(n for n in graph.node if n.op_type == "TopK")
+    exact = ancestors([producer["candidate_logits"]], stop=topk.name)  # the rescoring pass, up to the TopK
+    first = ancestors([topk]) - exact
+    nodes = [n.name for n in graph.node if n.op_type in ("MatMul", "Gemm") and n.name in first]
+    if not nodes:  # quantize_dynamic reads an empty list as "quantise everything"
+        raise ValueError(f"{src}: no first-pass MatMul found before the TopK")
+    inits = {i.name: i for i in graph.initializer}
+    shared = {i for n in graph.node if n.name in set(nodes) for i in n.input if i in inits}
+    for node in graph.node:
+        if node.name in exact:
+            for j, name in enumerate(node.input):
+                if name in shared:
+                    if f"{name}__exact" not in inits:
+                        own = onnx.TensorProto()
+                        own.CopyFrom(inits[name])
+                        own.name = f"{name}__exact"
+                        graph.initializer.append(own)
+                        inits[own.name] = own
+                    node.input[j] = f"{name}__exact"
+    onnx.save(model, str(src))
+    quantize_int8(src, dst, nodes)
 
 
 def export(
@@ -159,17 +206,11 @@ def export(
 
 def _write_graphs(model: VADv2, target: Path, inputs: tuple[np.ndarray, ...]) -> None:
     """planner.onnx, encoder.onnx and vocabulary.npy, traced on two of the parity samples."""
-    images, navi, ego, candidates = inputs
+    images = inputs[0]
     start = time.perf_counter()
-    with torch.no_grad():
-        scene, _ = model.scene_encoder(torch.from_numpy(images[:2]))
-    example_scene = []
-    for g in model.config.active_groups:
-        example_scene += [scene.tokens[g.name], scene.masks[g.name]]
-    planner_example = (*example_scene, *(torch.from_numpy(a[:2]) for a in (navi, ego, candidates)))
     export_graph(
         PlannerGraph(model),
-        planner_example,
+        _planner_example(model, inputs),
         planner_inputs(model),
         planner_outputs(model),
         target / "planner.onnx",
@@ -190,25 +231,30 @@ def _write_graphs(model: VADv2, target: Path, inputs: tuple[np.ndarray, ...]) ->
 def _gated_variants(
     model: VADv2, target: Path, inputs: tuple, threshold: float, force: bool, files: dict[str, str]
 ) -> dict:
-    """Quantises the planner and exports the rerank graph, measures int8 and int8_rerank against
-    PyTorch, and keeps a variant's files (adds them to `files`) only if it passes the gate (or
-    with `force`). Returns the Parity fields: both variants' figures and the rerank size."""
+    """Writes the quantised planners (int8: all of planner.onnx; int8_rerank: the first pass of
+    RerankPlannerGraph), measures each against PyTorch, and keeps a file (adds it to `files`)
+    only if it passes the gate (or with `force`). Returns the Parity fields they fill."""
     quantize_int8(target / "planner.onnx", target / "planner.int8.onnx")
-    _write_rerank_graph(model, target, inputs)
-    int8 = cpu_session(target / "planner.int8.onnx")
-    variants = {
-        "int8": int8,
-        "int8_rerank": RerankedPlanner(
-            int8, cpu_session(target / "rerank.onnx"), model.vocabulary.numpy(), RERANK_K
-        ),
-    }
-    out, keep = {"rerank_k": RERANK_K}, set()
-    for variant, planner in variants.items():
-        figures = planner_parity(model, planner, variant, *inputs, False, threshold)
+    fused = target / "planner.rerank.fp32.onnx"  # intermediate: only its quantised form is kept
+    export_graph(
+        RerankPlannerGraph(model),
+        _planner_example(model, inputs),
+        planner_inputs(model),
+        planner_outputs(model),
+        fused,
+    )
+    quantize_first_pass(fused, target / "planner.int8_rerank.onnx")
+    fused.unlink()
+    out = {"rerank_k": min(RERANK_K, model.config.vocab_size)}
+    for variant in ("int8", "int8_rerank"):
+        name = f"planner.{variant}.onnx"
+        figures = planner_parity(model, cpu_session(target / name), name, *inputs, False, threshold)
         failures = figures.gate_failures()
         if not failures or force:
-            keep.update(VARIANT_FILES[variant])
+            files[f"planner_{variant}"] = name
             figures = figures.model_copy(update={"forced": bool(failures)})
+        else:
+            (target / name).unlink()
         out[f"planner_{variant}"] = figures
         log.log(
             logging.WARNING if failures else logging.INFO,
@@ -218,24 +264,16 @@ def _gated_variants(
             if not failures
             else f"fails the parity gate ({'; '.join(failures)}): {'written anyway (--force)' if force else 'not written'}",
         )
-    for key, name in (("planner_int8", "planner.int8.onnx"), ("rerank", "rerank.onnx")):
-        if key in keep:
-            files[key] = name
-        else:
-            (target / name).unlink()
     return out
 
 
-def _write_rerank_graph(model: VADv2, target: Path, inputs: tuple[np.ndarray, ...]) -> None:
-    """rerank.onnx: the planner on the given trajectories only, traced on two parity samples."""
+def _planner_example(model: VADv2, inputs: tuple[np.ndarray, ...]) -> tuple[torch.Tensor, ...]:
+    """Planner graph inputs for tracing: two of the parity samples' scene tokens and features."""
     images, navi, ego, candidates = inputs
     with torch.no_grad():
         scene, _ = model.scene_encoder(torch.from_numpy(images[:2]))
     example = [t for g in model.config.active_groups for t in (scene.tokens[g.name], scene.masks[g.name])]
-    example += [torch.from_numpy(a[:2]) for a in (navi, ego, candidates)]
-    export_graph(
-        RerankGraph(model), tuple(example), planner_inputs(model), rerank_outputs(), target / "rerank.onnx"
-    )
+    return (*example, *(torch.from_numpy(a[:2]) for a in (navi, ego, candidates)))
 
 
 def _write_manifest(

@@ -14,6 +14,8 @@ encoder.onnx maps the sensor images to scene tokens and the scene-token heads' p
 
 from __future__ import annotations
 
+import copy
+
 import torch
 from torch import nn
 
@@ -165,27 +167,41 @@ class PlannerGraph(nn.Module):
         return logits, probs[:, :n], cand_logits, probs[:, n:]
 
 
-class RerankGraph(nn.Module):
-    """The planner's decoder and score head on the given trajectories only (no vocabulary): the
-    exact fp32 rescoring step of the int8_rerank variant (vadv2.contract.rerank). Same inputs as
-    planner.onnx; the output is one logit per trajectory in `candidates`."""
+# Entries the int8_rerank planner rescores in fp32: on the shipped model's 256 validation scenes
+# the fp32 top-1 was always among the quantised pass's top 64, and 64 queries cost ~2 % of 4,096.
+RERANK_K = 64
 
-    def __init__(self, model: VADv2):
+
+class RerankPlannerGraph(nn.Module):
+    """planner.onnx's inputs and outputs, computed in two passes: the whole vocabulary is scored,
+    its `k` best entries and the candidates are scored again by a second copy of the planner, and
+    those logits replace the first pass's (one softmax spans everything, as in planner.onnx).
+    The exporter quantises only the first pass (`quantize_first_pass`), so the trajectories that
+    decide the answer and the switching probability carry fp32 scores, and the cheap int8 pass
+    only chooses which ones those are; its errors in the tail move the normaliser a little."""
+
+    def __init__(self, model: VADv2, k: int = RERANK_K):
         super().__init__()
-        self.planner = model.planner
-        self.groups = [g.name for g in model.config.active_groups]
+        self.first = PlannerGraph(model)
+        self.exact = copy.deepcopy(model.planner)  # its own nodes, so quantisation can tell them apart
+        self.k = min(k, model.config.vocab_size)
+        self.groups = self.first.groups
 
-    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+    def forward(self, *inputs: torch.Tensor) -> tuple[torch.Tensor, ...]:
         g = len(self.groups)
         tokens = dict(zip(self.groups, inputs[0 : 2 * g : 2], strict=True))
         masks = dict(zip(self.groups, inputs[1 : 2 * g : 2], strict=True))
         navi, ego_state, candidates = inputs[2 * g :]
         scene = SceneTokens(tokens, masks)
-        return self.planner.score_tokens(self.planner.planning_token(candidates), scene, navi, ego_state)
-
-
-def rerank_outputs() -> list[dict]:
-    return [{"name": "logits", "shape": ["B", "K"], "dtype": "float32", "units": "score per trajectory"}]
+        first = self.first.planner.score_tokens(self.first.vocab_tokens, scene, navi, ego_state)  # (B, N)
+        top = first.topk(self.k, dim=-1).indices  # (B, k)
+        rescore = torch.cat([self.first.planner.vocabulary[top], candidates], dim=1)  # (B, k + K, T, 2)
+        exact = self.exact.score_tokens(self.exact.planning_token(rescore), scene, navi, ego_state)
+        logits = first.scatter(1, top, exact[:, : self.k])  # (B, N): the k entries' fp32 logits
+        cand_logits = exact[:, self.k :]  # (B, K)
+        probs = torch.cat([logits, cand_logits], dim=-1).softmax(-1)  # (B, N + K)
+        n = logits.shape[1]
+        return logits, probs[:, :n], cand_logits, probs[:, n:]
 
 
 class EncoderGraph(nn.Module):

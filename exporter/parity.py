@@ -79,8 +79,7 @@ def planner_parity(
     threshold: float = DEFAULT_CONFIDENCE_THRESHOLD,
 ) -> PlannerParity:
     """Scores the vocabulary and the candidates with PyTorch and with `planner` (an onnxruntime
-    session of a planner graph, or anything with its `run` and outputs, e.g. RerankedPlanner) from the
-    same (PyTorch) scene tokens: logit differences, plain and near-tie-aware top-1 agreement, top-10
+    session of a planner graph; `name` names it in errors) from the same (PyTorch) scene tokens: logit differences, plain and near-tie-aware top-1 agreement, top-10
     overlap, the top-1 probability's change and the switching decisions it flips at `threshold`.
     Probabilities are over all N + K entries, as the service ranks them."""
     with torch.no_grad():

@@ -11,8 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from vadv2.contract.features import FeatureSpec
-from vadv2.contract.manifest import VARIANT_FILES, Manifest, ManifestError
-from vadv2.contract.rerank import RerankedPlanner
+from vadv2.contract.manifest import Manifest, ManifestError
 from vadv2.contract.sessions import cpu_session
 
 log = logging.getLogger("vadv2.service")
@@ -94,22 +93,14 @@ class Engine:
         if problem:
             raise ModelDirError(f"{model_dir}: {problem}; serve --planner-variant fp32")
         self.planner_variant = planner_variant
+        planner_key = "planner" if planner_variant == "fp32" else f"planner_{planner_variant}"
         try:
-            sessions = {
-                key: cpu_session(model_dir / manifest.path_of(key), threads)
-                for key in (*VARIANT_FILES[planner_variant], "encoder")
-            }
+            self.planner = cpu_session(model_dir / manifest.path_of(planner_key), threads)
+            self.encoder = cpu_session(model_dir / manifest.path_of("encoder"), threads)
         except Exception as exc:  # onnxruntime raises its own untyped errors for bad graphs
             raise ModelDirError(
                 f"{model_dir}: onnxruntime cannot load the graphs ({str(exc).splitlines()[0][:200]})"
             ) from None
-        self.encoder = sessions["encoder"]
-        if planner_variant == "int8_rerank":
-            self.planner = RerankedPlanner(
-                sessions["planner_int8"], sessions["rerank"], self.info.vocabulary, manifest.parity.rerank_k
-            )
-        else:
-            self.planner = sessions["planner" if planner_variant == "fp32" else "planner_int8"]
         self.encoder_outputs = [o.name for o in self.encoder.get_outputs()]
 
     def run_planner(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:

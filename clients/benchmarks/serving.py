@@ -1,13 +1,16 @@
-"""Serving benchmark: the default model served three ways and loaded identically.
+"""Serving benchmark: the default model served four ways and loaded identically.
 
-    python clients/benchmarks/serving.py --model-dir service/model_repository/vadv2/2 \
-        --checkpoint models/default/vadv2.pt --out serving.json
+    python clients/benchmarks/serving.py --model-dir service/model_repository/vadv2/3 \
+        --checkpoint models/default/vadv2.pt --out runs/serving.json
 
-(1) vadv2-serve (binary encoded-scene body), (2) a plain FastAPI endpoint running the PyTorch
-checkpoint eagerly per request (the naive baseline a user would write), (3) the bare onnxruntime
-planner session called in-process on the same inputs (the limit). Saturation throughput comes from
-a closed loop; p50 / p99 from open loops at 50 % and 80 % of (1)'s saturation rate. Ratios are to
-(3). Needs the train/export extras (torch) for (2); a benchmark, not a test.
+(1) vadv2-serve, with the binary (safetensors) encoded-scene body and with the JSON base64 body,
+(2) LitServe serving the same planner.onnx through onnxruntime (JSON base64 body, one worker):
+a generic peer on the same graph, (3) a plain FastAPI endpoint running the PyTorch checkpoint
+eagerly per request (the naive baseline a user would write), (4) the bare onnxruntime planner
+session called in-process on the same inputs (the limit). Saturation throughput comes from a
+closed loop; p50 / p99 from open loops at 50 % and 80 % of (1)'s saturation rate. Ratios are to
+(4). Needs the train/export extras (torch) for (3) and the `benchmark` extra (litserve) for (2);
+a benchmark, not a test.
 """
 
 from __future__ import annotations
@@ -63,12 +66,57 @@ NAIVE_APP = textwrap.dedent("""
         return {"indices": i.tolist(), "probabilities": p.tolist(), "trajectories": model.vocabulary[i].tolist()}
 """)
 
+# The same planner.onnx behind LitServe, decoding the JSON body as the naive app does.
+LITSERVE_APP = textwrap.dedent("""
+    import base64, os, sys
+    from pathlib import Path
+    import litserve as ls, numpy as np
+    from vadv2.contract.manifest import Manifest
+    from vadv2.contract.sessions import cpu_session
+
+    class Planner(ls.LitAPI):
+        def setup(self, device):
+            model_dir = Path(os.environ["MODEL_DIR"])
+            manifest = Manifest.load(model_dir)
+            self.config = manifest.config
+            self.sess = cpu_session(model_dir / manifest.path_of("planner"), int(os.environ["THREADS"]))
+            self.vocabulary = np.load(model_dir / manifest.files["vocabulary"].path)
+
+        def decode_request(self, request):  # LitServe passes the parsed JSON body as `request`
+            body, c = request, self.config
+            dec = lambda t: np.frombuffer(base64.b64decode(t["b64"]), "<f4").reshape(t["shape"])
+            feeds = {}
+            for g, v in body["scene"].items():
+                feeds[f"{g}_tokens"] = dec(v["tokens"])[None]
+                feeds[f"{g}_mask"] = np.ones(feeds[f"{g}_tokens"].shape[:2], bool)
+            navi = np.zeros((1, len(c.navi_classes)), np.float32); navi[0, 0] = 1
+            feeds.update(navi=navi, ego_state=np.array([list(body["ego_state"].values())], np.float32),
+                         candidates=np.zeros((1, 0, c.num_waypoints, 2), np.float32))
+            return feeds, body.get("top_k", 5)
+
+        def predict(self, x):
+            feeds, k = x
+            probs = self.sess.run(["probabilities"], feeds)[0][0]
+            top = np.argsort(-probs)[:k]
+            return top, probs[top]
+
+        def encode_response(self, output):
+            top, p = output
+            return {"indices": top.tolist(), "probabilities": p.tolist(), "trajectories": self.vocabulary[top].tolist()}
+
+    if __name__ == "__main__":
+        server = ls.LitServer(Planner(api_path="/plan"), accelerator="cpu", workers_per_device=1)
+        server.run(port=int(sys.argv[1]), log_level="warning", generate_client_file=False)
+""")
+
 
 def wait_ready(url: str, proc: subprocess.Popen, path: str) -> None:
     end = time.monotonic() + 120
     while time.monotonic() < end:
         if proc.poll() is not None:
-            raise RuntimeError(proc.stdout.read() if proc.stdout else f"exited with code {proc.returncode}")
+            raise RuntimeError(
+                f"{url}: the server exited with code {proc.returncode} (see its .log beside --out)"
+            )
         try:
             if httpx.get(url + path, timeout=1).status_code == 200:
                 return
@@ -128,6 +176,23 @@ def bare(model_dir: Path, threads: int, duration: float, rates: list[float]) -> 
     return out
 
 
+def start(cmd: list[str], env: dict, log: Path) -> subprocess.Popen:
+    """A server process whose output goes to `log` (an unread pipe would fill and stall it)."""
+    with log.open("w") as out:
+        return subprocess.Popen(cmd, env=env, stdout=out, stderr=subprocess.STDOUT, text=True)
+
+
+def serve(cmd: list[str], env: dict, url: str, ready: str, payloads: list, args, rates, log: Path) -> dict:
+    """Starts one server, loads it (closed loop, then the open loops at `rates`), stops it."""
+    proc = start(cmd, env, log)
+    try:
+        wait_ready(url, proc, ready)
+        return load_server(url, payloads, args.duration, rates, args.concurrency)
+    finally:
+        proc.terminate()
+        proc.wait()
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--model-dir", required=True)
@@ -136,74 +201,50 @@ def main() -> int:
     p.add_argument("--duration", type=float, default=15.0)
     p.add_argument("--concurrency", type=int, default=8)
     p.add_argument("--out", default="runs/serving.json", help="JSON figures (default runs/serving.json)")
+    p.add_argument("--no-litserve", action="store_true", help="skip the LitServe peer")
     args = p.parse_args()
-    env = {**os.environ, "OMP_NUM_THREADS": str(args.threads)}
-    results = {}
+    env = {**os.environ, "OMP_NUM_THREADS": str(args.threads), "THREADS": str(args.threads)}
+    env.update(CHECKPOINT=args.checkpoint, MODEL_DIR=args.model_dir)
     port = 8123
-    ours = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "vadv2.service.cli",
-            "--model-dir",
-            args.model_dir,
-            "--port",
-            str(port),
-            "--threads",
-            str(args.threads),
-            "--log-level",
-            "warning",
-            "--max-queue-size",
-            "1000",
-        ],
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
     url = f"http://127.0.0.1:{port}"
+    ours = [sys.executable, "-m", "vadv2.service.cli", "--model-dir", args.model_dir, "--port", str(port)]
+    ours += ["--threads", str(args.threads), "--log-level", "warning", "--max-queue-size", "1000"]
+    ours += ["--planner-variant", "fp32"]  # the graph the peers and the bare session run
+    results = {}
+    folder = Path(args.out).resolve().parent
+    folder.mkdir(parents=True, exist_ok=True)
+    proc = start(ours, env, folder / "vadv2-serve.log")
     try:
-        wait_ready(url, ours, "/readyz")
+        wait_ready(url, proc, "/readyz")
         info = httpx.get(url + "/model").json()
-        results["vadv2-serve"] = load_server(
+        results["vadv2-serve (safetensors)"] = load_server(
             url, make_payloads(info, "binary", None), args.duration, None, args.concurrency
         )
-    finally:
-        ours.terminate()
-        ours.wait()
-    sat = results["vadv2-serve"]["saturation_rps"]
-    rates = [0.5 * sat, 0.8 * sat]
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    app_file = Path(args.out).resolve().parent / "vadv2_naive_torch_app.py"
-    app_file.write_text(NAIVE_APP)
-    naive = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "uvicorn",
-            "--app-dir",
-            str(app_file.parent),
-            f"{app_file.stem}:app",
-            "--port",
-            str(port + 1),
-            "--log-level",
-            "warning",
-        ],
-        env={**env, "THREADS": str(args.threads), "CHECKPOINT": args.checkpoint},
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
-    nurl = f"http://127.0.0.1:{port + 1}"
-    try:
-        wait_ready(nurl, naive, "/model")
-        results["naive FastAPI + PyTorch eager"] = load_server(
-            nurl, make_payloads(info, "json", None), args.duration, rates, args.concurrency
+        sat = results["vadv2-serve (safetensors)"]["saturation_rps"]
+        rates = [0.5 * sat, 0.8 * sat]
+        json_payloads = make_payloads(info, "json", None)
+        results["vadv2-serve (JSON base64)"] = load_server(
+            url, json_payloads, args.duration, rates, args.concurrency
         )
     finally:
-        naive.terminate()
-        naive.wait()
-        app_file.unlink(missing_ok=True)
+        proc.terminate()
+        proc.wait()
+    peers = [("naive FastAPI + PyTorch eager", "vadv2_naive_torch_app.py", NAIVE_APP)]
+    if not args.no_litserve:
+        peers.insert(0, ("LitServe, same planner.onnx", "vadv2_litserve_app.py", LITSERVE_APP))
+    for i, (name, file, source) in enumerate(peers, 1):
+        app, peer_port = folder / file, str(port + i)
+        app.write_text(source)
+        if source is NAIVE_APP:
+            cmd = [sys.executable, "-m", "uvicorn", "--app-dir", str(folder), f"{app.stem}:app"]
+            cmd, ready = [*cmd, "--port", peer_port, "--log-level", "warning"], "/model"
+        else:
+            cmd, ready = [sys.executable, str(app), peer_port], "/health"
+        try:
+            peer_url, log = f"http://127.0.0.1:{peer_port}", folder / f"{app.stem}.log"
+            results[name] = serve(cmd, env, peer_url, ready, json_payloads, args, rates, log)
+        finally:
+            app.unlink(missing_ok=True)
     results["bare onnxruntime in-process"] = bare(Path(args.model_dir), args.threads, args.duration, rates)
     limit = results["bare onnxruntime in-process"]
     print(

@@ -83,27 +83,19 @@ ModelConfig = Annotated[
     BeforeValidator(_config),
     PlainSerializer(lambda c: c.to_dict(), return_type=dict),
 ]
-# The files of an export: the three every export has, and the variants (planner_int8, the rerank
-# graph of the int8_rerank variant, *_optimized).
+# The files of an export: the three every export has, and the variants (the quantised planners,
+# *_optimized).
 FileKey = Literal[
     "planner",
     "encoder",
     "vocabulary",
     "planner_int8",
-    "rerank",
+    "planner_int8_rerank",
     "planner_optimized",
     "encoder_optimized",
     "planner_int8_optimized",
-    "rerank_optimized",
+    "planner_int8_rerank_optimized",
 ]
-# The planner graphs a service can run: fp32, the dynamically quantised one, and the quantised one
-# whose top entries the fp32 rerank graph rescores (vadv2.contract.rerank).
-PlannerVariant = Literal["fp32", "int8", "int8_rerank"]
-VARIANT_FILES: dict[str, tuple[str, ...]] = {
-    "fp32": ("planner",),
-    "int8": ("planner_int8",),
-    "int8_rerank": ("planner_int8", "rerank"),
-}
 
 
 # A faster planner graph may be served only where it chooses like fp32 (issue targets, on
@@ -165,7 +157,7 @@ class Parity(_Strict):
     # here but has no file.
     planner_int8: PlannerParity | None = None
     planner_int8_rerank: PlannerParity | None = None
-    rerank_k: int | None = None  # entries the int8_rerank variant rescores in fp32
+    rerank_k: int | None = None  # vocabulary entries the int8_rerank planner rescores in fp32
 
 
 class Manifest(_Strict):
@@ -196,7 +188,7 @@ class Manifest(_Strict):
         failures = figures.gate_failures()
         if failures:
             return f"the {variant} planner fails the parity gate ({'; '.join(failures)}, on {figures.samples} {self.parity.source})"
-        if any(key not in self.files for key in VARIANT_FILES[variant]):
+        if f"planner_{variant}" not in self.files:
             return f"no {variant} planner file in this export"
         return None
 

@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from vadv2.contract.manifest import Manifest, sha256_file
-from vadv2.contract.rerank import RERANK_K
 from vadv2.exporter.export import main as export_main
+from vadv2.exporter.graphs import RERANK_K
 from vadv2.models.checkpoint import load_checkpoint
 
 
@@ -166,9 +166,34 @@ def test_int8_is_written_only_where_it_passes_the_gate(tiny_checkpoint, tiny_dat
         figures = getattr(manifest.parity, f"planner_{variant}")
         passed[variant] = not figures.gate_failures()
         assert not figures.forced and (manifest.variant_problem(variant) is None) == passed[variant]
-    # The quantised planner is kept where either variant uses it, the rerank graph where int8_rerank passed.
-    assert ("planner_int8" in manifest.files) == (passed["int8"] or passed["int8_rerank"])
-    assert (tmp_path / "vadv2" / "1" / "planner.int8.onnx").exists() == ("planner_int8" in manifest.files)
-    assert ("rerank" in manifest.files) == passed["int8_rerank"]
-    assert (tmp_path / "vadv2" / "1" / "rerank.onnx").exists() == passed["int8_rerank"]
-    assert manifest.parity.rerank_k == RERANK_K
+        assert (f"planner_{variant}" in manifest.files) == passed[variant]
+        assert (tmp_path / "vadv2" / "1" / f"planner.{variant}.onnx").exists() == passed[variant]
+    assert manifest.parity.rerank_k == min(RERANK_K, manifest.config.vocab_size)
+    assert not (tmp_path / "vadv2" / "1" / "planner.rerank.fp32.onnx").exists()  # the intermediate
+
+
+def test_int8_rerank_scores_its_top_entries_and_the_candidates_in_fp32(tiny_model, tmp_path):
+    """RerankPlannerGraph with its first pass quantised: k entries (and every candidate) carry
+    fp32's logits, the rest the quantised pass's; one softmax spans all."""
+    from vadv2.exporter.export import _planner_example, export_graph, quantize_first_pass
+    from vadv2.exporter.graphs import PlannerGraph, RerankPlannerGraph, planner_inputs, planner_outputs
+    from vadv2.exporter.parity import parity_inputs
+
+    model = tiny_model.float().eval()
+    inputs = parity_inputs(model, None, 4)
+    example = _planner_example(model, inputs)
+    specs = planner_inputs(model), planner_outputs(model)
+    export_graph(PlannerGraph(model), example, *specs, tmp_path / "fp32.onnx")
+    export_graph(RerankPlannerGraph(model, k=8), example, *specs, tmp_path / "fused.onnx")
+    quantize_first_pass(tmp_path / "fused.onnx", tmp_path / "int8_rerank.onnx")
+    kinds = {n.op_type for n in onnx.load(str(tmp_path / "int8_rerank.onnx")).graph.node}
+    assert {"MatMulInteger", "MatMul", "TopK"} <= kinds  # both passes, one quantised
+    feeds = {s["name"]: t.numpy() for s, t in zip(specs[0], example, strict=True)}
+    exact = ort.InferenceSession(str(tmp_path / "fp32.onnx")).run(None, feeds)
+    logits, probs, cand_logits, cand_probs = ort.InferenceSession(str(tmp_path / "int8_rerank.onnx")).run(
+        None, feeds
+    )
+    np.testing.assert_allclose(cand_logits, exact[2], atol=1e-4)
+    same = np.isclose(logits, exact[0], atol=1e-4).sum(axis=1)
+    assert (same >= 8).all() and (same < logits.shape[1]).all(), same
+    np.testing.assert_allclose(probs.sum(1) + cand_probs.sum(1), 1.0, atol=1e-5)

@@ -69,14 +69,9 @@ def test_a_variant_that_passed_its_gate_is_served_by_default(tiny_model_dir, tmp
     assert not np.array_equal(a, b) and np.corrcoef(a.ravel(), b.ravel())[0, 1] > 0.9
 
 
-def test_int8_rerank_serves_fp32_logits_for_its_top_entries(tiny_model_dir, tmp_path):
-    """The int8_rerank planner: the first pass's RERANK_K best and the candidates carry fp32's
-    logits (rerank.onnx), the rest the int8 pass's; one softmax over all of them."""
+def test_int8_rerank_is_gated_like_int8_and_auto_takes_the_fastest_that_passed(tiny_model_dir, tmp_path):
     import json
 
-    import numpy as np
-
-    from vadv2.contract.rerank import RerankedPlanner
     from vadv2.service.engine import Engine, ModelDirError
 
     model = _with_int8_figures(tiny_model_dir, tmp_path)
@@ -85,35 +80,16 @@ def test_int8_rerank_serves_fp32_logits_for_its_top_entries(tiny_model_dir, tmp_
     (model / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(ModelDirError, match="int8_rerank planner fails the parity gate"):
         Engine(model, 1, "int8_rerank")
-    manifest["parity"]["planner_int8_rerank"].update(
-        near_tie_agreement=1.0, delta_top1_probability_p99=0.0, decision_flips=0.0
-    )
+    passing = {"near_tie_agreement": 1.0, "delta_top1_probability_p99": 0.0, "decision_flips": 0.0}
+    manifest["parity"]["planner_int8_rerank"].update(passing)
     manifest["parity"]["planner_int8"].update(near_tie_agreement=0.9)  # int8 alone fails
     (model / "manifest.json").write_text(json.dumps(manifest))
     assert Engine(model, 1, "auto").planner_variant == "int8_rerank"
     with pytest.raises(ModelDirError, match="depend on the rest of its batch"):
         Engine(model, 1, "int8_rerank", max_batch_size=4)
-
-    manifest["parity"]["planner_int8"].update(near_tie_agreement=1.0)
+    manifest["parity"]["planner_int8"].update(passing)
     (model / "manifest.json").write_text(json.dumps(manifest))
-    fp32, int8 = Engine(model, 1, "fp32"), Engine(model, 1, "int8")
-    feeds = fp32.blank_feeds()
-    rng = np.random.default_rng(0)
-    feeds["candidates"] = rng.normal(0, 3, (1, 3, *fp32.info.vocabulary.shape[1:])).astype(np.float32)
-    exact, first = fp32.run_planner(feeds), int8.run_planner(feeds)
-    # A small k, so that some entries keep the first pass's logits (the tiny vocabulary has 64).
-    k = 8
-    planner = RerankedPlanner(
-        int8.planner, Engine(model, 1, "int8_rerank").planner.rerank, fp32.info.vocabulary, k
-    )
-    logits, probs, cand_logits, cand_probs = planner.run(None, feeds)
-    top = np.argsort(-first["logits"][0])[:k]
-    rest = np.setdiff1d(np.arange(logits.shape[1]), top)
-    np.testing.assert_allclose(logits[0, top], exact["logits"][0, top], atol=1e-4)
-    np.testing.assert_array_equal(logits[0, rest], first["logits"][0, rest])
-    np.testing.assert_allclose(cand_logits, exact["candidate_logits"], atol=1e-4)
-    assert not np.allclose(first["logits"][0, top], exact["logits"][0, top], atol=1e-4)
-    assert abs(probs.sum() + cand_probs.sum() - 1.0) < 1e-5
+    assert Engine(model, 1, "auto").planner_variant == "int8"  # both passed: the faster one
 
 
 def test_serve_help_shows_the_defaults(capsys):
