@@ -103,10 +103,10 @@ FileKey = Literal[
 # >= 99.5 % of scenes (a swap inside a near-tie is allowed), |delta top-1 probability| p99 <= 0.01,
 # and at most 0.5 % of learned/fallback decisions flip at the switching threshold.
 # The switching threshold the service defaults to and the gate counts flips at. Chosen on
-# closed-loop validation seeds only, after calibration (models/default/closed-loop-val.md): 21
-# episodes per threshold could not separate 0.1, 0.15 and 0.2 (no collision each), so the study
-# was rerun on 56: 0.1 collided in 8.9 % of episodes at 14.9 % fallback, 0.15 in 3.6 % at 19.2 %,
-# 0.2 in 3.6 % at 21.6 %. 0.15: fewest collisions within a 20 % fallback budget.
+# closed-loop validation seeds only, after calibration (models/default/closed-loop-val.md): on 56
+# val episodes per threshold the round-3 model collided once at 0.1 (5.0 % fallback) and never at
+# 0.15 (10.4 %) or 0.2 (14.9 %): fewest collisions within a 20 % fallback budget, then the least
+# fallback, gives 0.15.
 DEFAULT_CONFIDENCE_THRESHOLD = 0.15
 NEAR_TIE = 0.95
 GATE = {

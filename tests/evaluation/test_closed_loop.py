@@ -22,6 +22,16 @@ def _ego_on_empty_road(speed: float):
     return env, ego
 
 
+def test_the_threshold_has_the_fewest_collisions_then_the_least_fallback():
+    def row(t, collisions, fallback, ds):
+        return {"threshold": t, "collision_rate": collisions, "fallback_rate": fallback, "driving_score": ds}
+
+    study = [row(0.1, 0.018, 0.05, 0.988), row(0.15, 0.0, 0.104, 0.9970), row(0.2, 0.0, 0.149, 0.9974)]
+    assert scoring.recommend_threshold(study) == 0.15  # a tie on collisions: less fallback, not more DS
+    assert scoring.recommend_threshold(study, max_fallback=0.08) == 0.1
+    assert scoring.recommend_threshold(study, max_fallback=0.01) is None
+
+
 def test_planner_source_is_a_url_or_a_model_directory():
     assert str(PlannerSource(url="http://127.0.0.1:8000")) == "url http://127.0.0.1:8000"
     for both_or_neither in ({}, {"url": "http://x", "model_dir": "m"}):

@@ -68,12 +68,14 @@ MAX_FALLBACK = 0.20
 
 def recommend_threshold(study: list[dict], max_fallback: float = MAX_FALLBACK) -> float | None:
     """The threshold with the fewest collisions among those handing at most `max_fallback` of the
-    steps to the rule-based planner (ties: the higher driving score). Run it on the val split:
-    choosing on test seeds would tune on them."""
+    steps to the rule-based planner; ties go to the least fallback (the driving score would prefer
+    more of it, since the fallback is the demonstrator: round 3's val study tied 0.15 and 0.2 at no
+    collision and DS 0.997, and a DS tie-break took 0.2 by < 0.001 at 14.9 % fallback against
+    10.4 %). Run it on the val split: choosing on test seeds would tune on them."""
     allowed = [r for r in study if r["fallback_rate"] <= max_fallback]
     if not allowed:
         return None
-    return min(allowed, key=lambda r: (r["collision_rate"], -r["driving_score"]))["threshold"]
+    return min(allowed, key=lambda r: (r["collision_rate"], r["fallback_rate"]))["threshold"]
 
 
 def targets(policies: dict) -> dict:
