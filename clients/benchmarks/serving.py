@@ -17,8 +17,10 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
 import os
+import signal
 import subprocess
 import sys
 import textwrap
@@ -177,9 +179,19 @@ def bare(model_dir: Path, threads: int, duration: float, rates: list[float]) -> 
 
 
 def start(cmd: list[str], env: dict, log: Path) -> subprocess.Popen:
-    """A server process whose output goes to `log` (an unread pipe would fill and stall it)."""
+    """A server process in a session of its own, its output to `log` (an unread pipe would fill
+    and stall it)."""
     with log.open("w") as out:
-        return subprocess.Popen(cmd, env=env, stdout=out, stderr=subprocess.STDOUT, text=True)
+        return subprocess.Popen(
+            cmd, env=env, stdout=out, stderr=subprocess.STDOUT, text=True, start_new_session=True
+        )
+
+
+def stop(proc: subprocess.Popen) -> None:
+    """SIGTERM to the server's whole process group: LitServe's workers outlive their parent."""
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(proc.pid, signal.SIGTERM)
+    proc.wait()
 
 
 def serve(cmd: list[str], env: dict, url: str, ready: str, payloads: list, args, rates, log: Path) -> dict:
@@ -189,8 +201,7 @@ def serve(cmd: list[str], env: dict, url: str, ready: str, payloads: list, args,
         wait_ready(url, proc, ready)
         return load_server(url, payloads, args.duration, rates, args.concurrency)
     finally:
-        proc.terminate()
-        proc.wait()
+        stop(proc)
 
 
 def main() -> int:
@@ -227,8 +238,7 @@ def main() -> int:
             url, json_payloads, args.duration, rates, args.concurrency
         )
     finally:
-        proc.terminate()
-        proc.wait()
+        stop(proc)
     peers = [("naive FastAPI + PyTorch eager", "vadv2_naive_torch_app.py", NAIVE_APP)]
     if not args.no_litserve:
         peers.insert(0, ("LitServe, same planner.onnx", "vadv2_litserve_app.py", LITSERVE_APP))
