@@ -14,8 +14,6 @@ encoder.onnx maps the sensor images to scene tokens and the scene-token heads' p
 
 from __future__ import annotations
 
-import copy
-
 import torch
 from torch import nn
 
@@ -134,6 +132,22 @@ def encoder_outputs(model: VADv2) -> list[dict]:
     return specs
 
 
+def _unpack(groups: list[str], inputs: tuple[torch.Tensor, ...]) -> tuple:
+    """planner.onnx's positional inputs -> (scene tokens, navi, ego_state, candidates)."""
+    g = len(groups)
+    tokens = dict(zip(groups, inputs[0 : 2 * g : 2], strict=True))
+    masks = dict(zip(groups, inputs[1 : 2 * g : 2], strict=True))
+    navi, ego_state, candidates = inputs[2 * g :]
+    return SceneTokens(tokens, masks), navi, ego_state, candidates
+
+
+def _outputs(logits: torch.Tensor, cand_logits: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """planner.onnx's outputs: one softmax over vocabulary (B, N) and candidates (B, K) together."""
+    probs = torch.cat([logits, cand_logits], dim=-1).softmax(-1)  # (B, N + K)
+    n = logits.shape[1]
+    return logits, probs[:, :n], cand_logits, probs[:, n:]
+
+
 class PlannerGraph(nn.Module):
     def __init__(self, model: VADv2):
         super().__init__()
@@ -149,11 +163,7 @@ class PlannerGraph(nn.Module):
             )  # (N, D), folded
 
     def forward(self, *inputs: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        g = len(self.groups)
-        tokens = dict(zip(self.groups, inputs[0 : 2 * g : 2], strict=True))
-        masks = dict(zip(self.groups, inputs[1 : 2 * g : 2], strict=True))
-        navi, ego_state, candidates = inputs[2 * g :]
-        scene = SceneTokens(tokens, masks)
+        scene, navi, ego_state, candidates = _unpack(self.groups, inputs)
         logits = self.planner.score_tokens(self.vocab_tokens, scene, navi, ego_state)  # (B, N)
         # One dummy candidate is appended and its score dropped: the exported reshapes cannot
         # infer sizes of an empty (K = 0) tensor, and callers mostly send none.
@@ -162,13 +172,11 @@ class PlannerGraph(nn.Module):
         cand_logits = self.planner.score_tokens(self.planner.planning_token(padded), scene, navi, ego_state)[
             :, :-1
         ]  # (B, K)
-        probs = torch.cat([logits, cand_logits], dim=-1).softmax(-1)  # (B, N + K)
-        n = logits.shape[1]
-        return logits, probs[:, :n], cand_logits, probs[:, n:]
+        return _outputs(logits, cand_logits)
 
 
 # Entries the int8_rerank planner rescores in fp32: on the shipped model's 256 validation scenes
-# the fp32 top-1 was always among the quantised pass's top 64, and 64 queries cost ~2 % of 4,096.
+# the fp32 top-1 was always among the quantised pass's top 64 (64 queries: 1.6 % of the vocabulary's).
 RERANK_K = 64
 
 
@@ -183,25 +191,21 @@ class RerankPlannerGraph(nn.Module):
     def __init__(self, model: VADv2, k: int = RERANK_K):
         super().__init__()
         self.first = PlannerGraph(model)
-        self.exact = copy.deepcopy(model.planner)  # its own nodes, so quantisation can tell them apart
+        self.exact = (
+            model.planner
+        )  # the same weights; quantize_first_pass tells the passes apart by graph position
         self.k = min(k, model.config.vocab_size)
         self.groups = self.first.groups
 
     def forward(self, *inputs: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        g = len(self.groups)
-        tokens = dict(zip(self.groups, inputs[0 : 2 * g : 2], strict=True))
-        masks = dict(zip(self.groups, inputs[1 : 2 * g : 2], strict=True))
-        navi, ego_state, candidates = inputs[2 * g :]
-        scene = SceneTokens(tokens, masks)
+        scene, navi, ego_state, candidates = _unpack(self.groups, inputs)
         first = self.first.planner.score_tokens(self.first.vocab_tokens, scene, navi, ego_state)  # (B, N)
         top = first.topk(self.k, dim=-1).indices  # (B, k)
         rescore = torch.cat([self.first.planner.vocabulary[top], candidates], dim=1)  # (B, k + K, T, 2)
         exact = self.exact.score_tokens(self.exact.planning_token(rescore), scene, navi, ego_state)
         logits = first.scatter(1, top, exact[:, : self.k])  # (B, N): the k entries' fp32 logits
         cand_logits = exact[:, self.k :]  # (B, K)
-        probs = torch.cat([logits, cand_logits], dim=-1).softmax(-1)  # (B, N + K)
-        n = logits.shape[1]
-        return logits, probs[:, :n], cand_logits, probs[:, n:]
+        return _outputs(logits, cand_logits)
 
 
 class EncoderGraph(nn.Module):
