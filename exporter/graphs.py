@@ -141,6 +141,14 @@ def _unpack(groups: list[str], inputs: tuple[torch.Tensor, ...]) -> tuple:
     return SceneTokens(tokens, masks), navi, ego_state, candidates
 
 
+def _padded_candidate_tokens(planner, candidates: torch.Tensor) -> torch.Tensor:
+    """Planning tokens of the candidates (B, K, T, 2) and of one appended dummy: (B, K+1, D).
+    Callers drop the dummy's score. onnxruntime rewrites the encoding's Reshape to infer a size
+    (0, 0, -1), which fails on an empty (K = 0) tensor, and callers mostly send none."""
+    dummy = candidates.new_zeros((candidates.shape[0], 1, *candidates.shape[2:]))  # (B, 1, T, 2)
+    return planner.planning_token(torch.cat([candidates, dummy], dim=1))  # (B, K+1, D)
+
+
 def _outputs(logits: torch.Tensor, cand_logits: torch.Tensor) -> tuple[torch.Tensor, ...]:
     """planner.onnx's outputs: one softmax over vocabulary (B, N) and candidates (B, K) together."""
     probs = torch.cat([logits, cand_logits], dim=-1).softmax(-1)  # (B, N + K)
@@ -165,13 +173,8 @@ class PlannerGraph(nn.Module):
     def forward(self, *inputs: torch.Tensor) -> tuple[torch.Tensor, ...]:
         scene, navi, ego_state, candidates = _unpack(self.groups, inputs)
         logits = self.planner.score_tokens(self.vocab_tokens, scene, navi, ego_state)  # (B, N)
-        # One dummy candidate is appended and its score dropped: the exported reshapes cannot
-        # infer sizes of an empty (K = 0) tensor, and callers mostly send none.
-        dummy = candidates.new_zeros((candidates.shape[0], 1, *candidates.shape[2:]))  # (B, 1, T, 2)
-        padded = torch.cat([candidates, dummy], dim=1)  # (B, K+1, T, 2)
-        cand_logits = self.planner.score_tokens(self.planner.planning_token(padded), scene, navi, ego_state)[
-            :, :-1
-        ]  # (B, K)
+        padded = _padded_candidate_tokens(self.planner, candidates)  # (B, K+1, D)
+        cand_logits = self.planner.score_tokens(padded, scene, navi, ego_state)[:, :-1]  # (B, K)
         return _outputs(logits, cand_logits)
 
 
@@ -201,8 +204,12 @@ class RerankPlannerGraph(nn.Module):
         scene, navi, ego_state, candidates = _unpack(self.groups, inputs)
         first = self.first.planner.score_tokens(self.first.vocab_tokens, scene, navi, ego_state)  # (B, N)
         top = first.topk(self.k, dim=-1).indices  # (B, k)
-        rescore = torch.cat([self.first.planner.vocabulary[top], candidates], dim=1)  # (B, k + K, T, 2)
-        exact = self.exact.score_tokens(self.exact.planning_token(rescore), scene, navi, ego_state)
+        # The k entries' planning tokens are gathered from the precomputed ones: encoding them again
+        # costs onnxruntime's scalar Sin/Cos ~2 ms (measured), and only the candidates need it.
+        tokens = torch.cat(
+            [self.first.vocab_tokens[top], _padded_candidate_tokens(self.exact, candidates)], dim=1
+        )  # (B, k + K + 1, D)
+        exact = self.exact.score_tokens(tokens, scene, navi, ego_state)[:, :-1]  # (B, k + K)
         logits = first.scatter(1, top, exact[:, : self.k])  # (B, N): the k entries' fp32 logits
         cand_logits = exact[:, self.k :]  # (B, K)
         return _outputs(logits, cand_logits)

@@ -1,16 +1,18 @@
 """Serving benchmark: the default model served four ways and loaded identically.
 
-    python clients/benchmarks/serving.py --model-dir service/model_repository/vadv2/3 \
-        --checkpoint models/default/vadv2.pt --out runs/serving.json
+    python clients/benchmarks/serving.py --model-dir service/model_repository/vadv2/5 \
+        --checkpoint models/default/vadv2.pt [--planner-variant int8_rerank] --out runs/serving.json
 
 (1) vadv2-serve, with the binary (safetensors) encoded-scene body and with the JSON base64 body,
-(2) LitServe serving the same planner.onnx through onnxruntime (JSON base64 body, one worker):
+(2) LitServe serving the same planner graph through onnxruntime (JSON base64 body, one worker):
 a generic peer on the same graph, (3) a plain FastAPI endpoint running the PyTorch checkpoint
 eagerly per request (the naive baseline a user would write), (4) the bare onnxruntime planner
-session called in-process on the same inputs (the limit). Saturation throughput comes from a
-closed loop; p50 / p99 from open loops at 50 % and 80 % of (1)'s saturation rate. Ratios are to
-(4). Needs the train/export extras (torch) for (3) and the `benchmark` extra (litserve) for (2);
-a benchmark, not a test.
+session called in-process on the same inputs (the limit). Every engine runs the same planner
+variant (--planner-variant, fp32 by default). Each server gets a closed loop at concurrency 1
+(the serving overhead: throughput and p50 against the bare session's), a closed loop at
+--concurrency (saturation), and open loops at 50 % and 80 % of (1)'s saturation rate. Ratios are
+to (4). Needs the train/export extras (torch) for (3) and the `benchmark` extra (litserve) for
+(2); a benchmark, not a test.
 """
 
 from __future__ import annotations
@@ -81,7 +83,7 @@ LITSERVE_APP = textwrap.dedent("""
             model_dir = Path(os.environ["MODEL_DIR"])
             manifest = Manifest.load(model_dir)
             self.config = manifest.config
-            self.sess = cpu_session(model_dir / manifest.path_of("planner"), int(os.environ["THREADS"]))
+            self.sess = cpu_session(model_dir / manifest.path_of(os.environ["PLANNER_KEY"]), int(os.environ["THREADS"]))
             self.vocabulary = np.load(model_dir / manifest.files["vocabulary"].path)
 
         def decode_request(self, request):  # LitServe passes the parsed JSON body as `request`
@@ -130,19 +132,25 @@ def wait_ready(url: str, proc: subprocess.Popen, path: str) -> None:
 def load_server(
     url: str, payloads: list, duration: float, rates: list[float] | None, concurrency: int
 ) -> dict:
+    one = summarize(*asyncio.run(run_closed(url, payloads, 1, duration, 10**6, 30.0)), None)
     sat = summarize(*asyncio.run(run_closed(url, payloads, concurrency, duration, 10**6, 30.0)), None)
-    out = {"saturation_rps": sat["throughput_rps"], "saturation": sat}
+    out = {
+        "c1_rps": one["throughput_rps"],
+        "c1": one,
+        "saturation_rps": sat["throughput_rps"],
+        "saturation": sat,
+    }
     for r in rates or [0.5 * sat["throughput_rps"], 0.8 * sat["throughput_rps"]]:
         out[f"open_{r:.1f}"] = summarize(*asyncio.run(run_open(url, payloads, r, duration, 10**6, 30.0)), r)
     return out
 
 
-def bare(model_dir: Path, threads: int, duration: float, rates: list[float]) -> dict:
+def bare(model_dir: Path, key: str, threads: int, duration: float, rates: list[float]) -> dict:
     """The planner session in-process, one request at a time, on the service's inputs."""
 
     manifest = Manifest.load(model_dir)
     c = manifest.config
-    sess = cpu_session(model_dir / manifest.path_of("planner"), threads)
+    sess = cpu_session(model_dir / manifest.path_of(key), threads)
     rng = np.random.default_rng(0)
     feeds = {
         "navi": np.eye(len(c.navi_classes), dtype=np.float32)[:1],
@@ -159,7 +167,9 @@ def bare(model_dir: Path, threads: int, duration: float, rates: list[float]) -> 
         t = time.perf_counter()
         sess.run(None, feeds)
         times.append(time.perf_counter() - t)
-    out = {"saturation_rps": len(times) / (time.perf_counter() - t0)}
+    rps = len(times) / (time.perf_counter() - t0)
+    c1 = {"p50_ms": float(np.percentile(times, 50) * 1000), "p99_ms": float(np.percentile(times, 99) * 1000)}
+    out = {"c1_rps": rps, "c1": c1, "saturation_rps": rps}  # one request at a time is its saturation
     for rate in rates:  # open loop, one server thread: latency from each scheduled arrival
         n, start, lat = int(rate * duration), time.perf_counter(), []
         for i in range(n):
@@ -213,14 +223,28 @@ def main() -> int:
     p.add_argument("--concurrency", type=int, default=8)
     p.add_argument("--out", default="runs/serving.json", help="JSON figures (default runs/serving.json)")
     p.add_argument("--no-litserve", action="store_true", help="skip the LitServe peer")
+    p.add_argument(
+        "--planner-variant",
+        default="fp32",
+        choices=["fp32", "int8", "int8_rerank"],
+        help="the planner graph every onnxruntime engine runs (default fp32)",
+    )
     args = p.parse_args()
-    env = {**os.environ, "OMP_NUM_THREADS": str(args.threads), "THREADS": str(args.threads)}
+    key = "planner" if args.planner_variant == "fp32" else f"planner_{args.planner_variant}"
+    if key not in Manifest.load(Path(args.model_dir)).files:
+        p.error(f"{args.model_dir} has no {args.planner_variant} planner (its manifest lists none)")
+    env = {
+        **os.environ,
+        "OMP_NUM_THREADS": str(args.threads),
+        "THREADS": str(args.threads),
+        "PLANNER_KEY": key,
+    }
     env.update(CHECKPOINT=args.checkpoint, MODEL_DIR=args.model_dir)
     port = 8123
     url = f"http://127.0.0.1:{port}"
     ours = [sys.executable, "-m", "vadv2.service.cli", "--model-dir", args.model_dir, "--port", str(port)]
     ours += ["--threads", str(args.threads), "--log-level", "warning", "--max-queue-size", "1000"]
-    ours += ["--planner-variant", "fp32"]  # the graph the peers and the bare session run
+    ours += ["--planner-variant", args.planner_variant]  # the graph the peers and the bare session run
     results = {}
     folder = Path(args.out).resolve().parent
     folder.mkdir(parents=True, exist_ok=True)
@@ -255,10 +279,13 @@ def main() -> int:
             results[name] = serve(cmd, env, peer_url, ready, json_payloads, args, rates, log)
         finally:
             app.unlink(missing_ok=True)
-    results["bare onnxruntime in-process"] = bare(Path(args.model_dir), args.threads, args.duration, rates)
+    results["bare onnxruntime in-process"] = bare(
+        Path(args.model_dir), key, args.threads, args.duration, rates
+    )
     limit = results["bare onnxruntime in-process"]
+    print(f"planner variant: {args.planner_variant}")
     print(
-        f"{'server':<32} {'sat. req/s':>10} {'x bare':>7}   "
+        f"{'server':<32} {'c=1 req/s':>9} {'x bare':>7} {'c=1 p50':>8} {'- bare':>7} {'sat. req/s':>10} {'x bare':>7}   "
         + "   ".join(f"p50/p99 @{r:.1f} rps (x bare)" for r in rates)
     )
     for name, r in results.items():
@@ -270,11 +297,14 @@ def main() -> int:
                 f"{cell.get('p50_ms', float('nan')):7.1f}/{cell.get('p99_ms', float('nan')):7.1f} ms "
                 f"({cell.get('p50_ms', float('nan')) / b['p50_ms']:.2f}/{cell.get('p99_ms', float('nan')) / b['p99_ms']:.2f})"
             )
+        p50 = r["c1"]["p50_ms"]
         print(
-            f"{name:<32} {r['saturation_rps']:>10.1f} {r['saturation_rps'] / limit['saturation_rps']:>7.2f}   "
-            + "   ".join(cells)
+            f"{name:<32} {r['c1_rps']:>9.1f} {r['c1_rps'] / limit['c1_rps']:>7.2f} {p50:>6.1f}ms "
+            f"{p50 - limit['c1']['p50_ms']:>+5.1f}ms {r['saturation_rps']:>10.1f} "
+            f"{r['saturation_rps'] / limit['saturation_rps']:>7.2f}   " + "   ".join(cells)
         )
-    Path(args.out).write_text(json.dumps({"rates": rates, "results": results}, indent=2))
+    figures = {"planner_variant": args.planner_variant, "rates": rates, "results": results}
+    Path(args.out).write_text(json.dumps(figures, indent=2))
     return 0
 
 

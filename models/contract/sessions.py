@@ -5,6 +5,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
+# Fusions that make this graph slower on the CPU provider. SkipLayerNormFusion turns each residual
+# Add + LayerNormalization into SkipLayerNormalization, whose CPU kernel took 1.4 ms per call over
+# the (4096, 256) planning tokens against 0.2 ms for the unfused pair: disabling it made the
+# int8_rerank planner 0.80x as long (onnxruntime 1.32, 2-core Xeon, A/B in one process).
+DISABLED_OPTIMIZERS = ["SkipLayerNormFusion"]
+
 
 def cpu_session(path: Path, threads: int = 0, level: str | None = None, save_to: Path | None = None):
     """An InferenceSession for `path`. threads 0: onnxruntime's default. `level` ("basic",
@@ -23,4 +29,6 @@ def cpu_session(path: Path, threads: int = 0, level: str | None = None, save_to:
         }[level]
     if save_to is not None:
         opts.optimized_model_filepath = str(save_to)
-    return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    return ort.InferenceSession(
+        str(path), opts, providers=["CPUExecutionProvider"], disabled_optimizers=DISABLED_OPTIMIZERS
+    )

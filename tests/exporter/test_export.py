@@ -186,14 +186,21 @@ def test_int8_rerank_scores_its_top_entries_and_the_candidates_in_fp32(tiny_mode
     export_graph(PlannerGraph(model), example, *specs, tmp_path / "fp32.onnx")
     export_graph(RerankPlannerGraph(model, k=8), example, *specs, tmp_path / "fused.onnx")
     quantize_first_pass(tmp_path / "fused.onnx", tmp_path / "int8_rerank.onnx")
-    kinds = {n.op_type for n in onnx.load(str(tmp_path / "int8_rerank.onnx")).graph.node}
-    assert {"MatMulInteger", "MatMul", "TopK"} <= kinds  # both passes, one quantised
+    graph = onnx.load(str(tmp_path / "int8_rerank.onnx")).graph
+    # Both passes, one quantised:
+    assert {"MatMulInteger", "MatMul", "TopK"} <= {n.op_type for n in graph.node}
+    # The k entries' planning tokens are gathered, not encoded again: sinusoids see candidates only.
+    names = {i.name for i in graph.input}
+    for node in (n for n in graph.node if n.op_type in ("Sin", "Cos")):
+        assert _ancestors(graph, None, node.input, names) == {"candidates"}, node.name
     feeds = {s["name"]: t.numpy() for s, t in zip(specs[0], example, strict=True)}
-    exact = ort.InferenceSession(str(tmp_path / "fp32.onnx")).run(None, feeds)
-    logits, probs, cand_logits, cand_probs = ort.InferenceSession(str(tmp_path / "int8_rerank.onnx")).run(
-        None, feeds
-    )
-    np.testing.assert_allclose(cand_logits, exact[2], atol=1e-4)
-    same = np.isclose(logits, exact[0], atol=1e-4).sum(axis=1)
-    assert (same >= 8).all() and (same < logits.shape[1]).all(), same
-    np.testing.assert_allclose(probs.sum(1) + cand_probs.sum(1), 1.0, atol=1e-5)
+    fp32, rerank = (ort.InferenceSession(str(tmp_path / f)) for f in ("fp32.onnx", "int8_rerank.onnx"))
+    for k in (feeds["candidates"].shape[1], 0):  # with candidates, and none (the common call)
+        feeds["candidates"] = feeds["candidates"][:, :k]
+        exact = fp32.run(None, feeds)
+        logits, probs, cand_logits, cand_probs = rerank.run(None, feeds)
+        assert cand_logits.shape == (logits.shape[0], k)
+        np.testing.assert_allclose(cand_logits, exact[2], atol=1e-4)
+        same = np.isclose(logits, exact[0], atol=1e-4).sum(axis=1)
+        assert (same >= 8).all() and (same < logits.shape[1]).all(), same
+        np.testing.assert_allclose(probs.sum(1) + cand_probs.sum(1), 1.0, atol=1e-5)
