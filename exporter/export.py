@@ -31,7 +31,7 @@ from vadv2.contract.manifest import (
     SourceCheckpoint,
     sha256_file,
 )
-from vadv2.contract.sessions import cpu_session
+from vadv2.contract.sessions import ort_session
 from vadv2.models.checkpoint import CheckpointError, load_checkpoint
 from vadv2.models.model import VADv2
 
@@ -90,7 +90,7 @@ def fold_constants(path: Path) -> None:
     query projection of the vocabulary as a Gemm on two initializers) with onnxruntime's basic
     level: standard-ONNX rewrites only, so the file stays portable."""
     tmp = path.with_suffix(".folded.onnx")
-    cpu_session(path, level="basic", save_to=tmp)
+    ort_session(path, level="basic", save_to=tmp)
     tmp.replace(path)
 
 
@@ -102,7 +102,7 @@ def next_version(root: Path) -> str:
 def optimize_offline(src: Path, dst: Path) -> None:
     """Save onnxruntime's extended-level optimised graph: the service then starts without
     re-optimising (the extended level is portable across CPUs, unlike the layout level)."""
-    cpu_session(src, level="extended", save_to=dst)
+    ort_session(src, level="extended", save_to=dst)
 
 
 def quantize_int8(src: Path, dst: Path, nodes: list[str] | None = None) -> None:
@@ -112,7 +112,7 @@ def quantize_int8(src: Path, dst: Path, nodes: list[str] | None = None) -> None:
     quantize_dynamic(str(src), str(dst), weight_type=QuantType.QInt8, nodes_to_quantize=nodes)
 
 
-def quantize_first_pass(src: Path, dst: Path) -> None:
+def quantize_first_pass(src: Path, dst: Path, vocab_size: int) -> None:
     """Quantises RerankPlannerGraph's first pass only: the MatMul/Gemm nodes the TopK depends on
     and the exact pass does not. The exporter deduplicates equal initializers, so the two passes
     read the same weight tensors; the exact pass gets its own copies first, or quantising the
@@ -122,6 +122,7 @@ def quantize_first_pass(src: Path, dst: Path) -> None:
     model = onnx.load(str(src))
     graph = model.graph
     producer = {o: n for n in graph.node for o in n.output}
+    inits = {i.name: i for i in graph.initializer}
 
     def ancestors(starts, stop: str | None = None) -> set[str]:
         seen, stack = set(), list(starts)
@@ -139,10 +140,23 @@ def quantize_first_pass(src: Path, dst: Path) -> None:
     topk = next(n for n in graph.node if n.op_type == "TopK")
     exact = ancestors([producer["candidate_logits"]], stop=topk.name)  # the rescoring pass, up to the TopK
     first = ancestors([topk]) - exact
-    nodes = [n.name for n in graph.node if n.op_type in ("MatMul", "Gemm") and n.name in first]
+    # Only the products over the whole vocabulary pay for int8's per-call activation scaling: the
+    # key/value projections of the few scene tokens and the score head's last (D -> 1) product
+    # stay fp32 (cheaper so, and exact).
+    over_vocab = {i for i in inits if vocab_size in inits[i].dims}  # the planning tokens, folded or not
+    for node in graph.node:  # topological order: whatever these feed
+        if any(i in over_vocab for i in node.input):
+            over_vocab.update(node.output)
+    nodes = [
+        n.name
+        for n in graph.node
+        if n.op_type in ("MatMul", "Gemm")
+        and n.name in first
+        and n.input[0] in over_vocab
+        and not (n.input[1] in inits and inits[n.input[1]].dims[-1] == 1)
+    ]
     if not nodes:  # quantize_dynamic reads an empty list as "quantise everything"
         raise ValueError(f"{src}: no first-pass MatMul found before the TopK")
-    inits = {i.name: i for i in graph.initializer}
     shared = {i for n in graph.node if n.name in set(nodes) for i in n.input if i in inits}
     for node in graph.node:
         if node.name in exact:
@@ -189,7 +203,7 @@ def export(
         "source": "validation samples" if data else "seeded random scenes",
         "encoder": encoder_parity(model, target / "encoder.onnx", images),
         "planner_fp32": planner_parity(
-            model, cpu_session(target / "planner.onnx"), "planner.onnx", *inputs, True, threshold
+            model, ort_session(target / "planner.onnx"), "planner.onnx", *inputs, True, threshold
         ),
     }
     files = {"planner": "planner.onnx", "encoder": "encoder.onnx", "vocabulary": "vocabulary.npy"}
@@ -243,12 +257,12 @@ def _gated_variants(
         planner_outputs(model),
         fused,
     )
-    quantize_first_pass(fused, target / "planner.int8_rerank.onnx")
+    quantize_first_pass(fused, target / "planner.int8_rerank.onnx", model.config.vocab_size)
     fused.unlink()
     out = {"rerank_k": min(RERANK_K, model.config.vocab_size)}
     for variant in ("int8", "int8_rerank"):
         name = f"planner.{variant}.onnx"
-        figures = planner_parity(model, cpu_session(target / name), name, *inputs, False, threshold)
+        figures = planner_parity(model, ort_session(target / name), name, *inputs, False, threshold)
         failures = figures.gate_failures()
         if not failures or force:
             files[f"planner_{variant}"] = name

@@ -9,7 +9,7 @@ import torch
 
 from vadv2.contract.features import FeatureSpec
 from vadv2.contract.manifest import DEFAULT_CONFIDENCE_THRESHOLD, NEAR_TIE, EncoderParity, PlannerParity
-from vadv2.contract.sessions import cpu_session
+from vadv2.contract.sessions import ort_session
 from vadv2.models.model import VADv2
 
 
@@ -47,7 +47,7 @@ def parity_inputs(model: VADv2, data: Path | None, samples: int) -> tuple[np.nda
 
 
 def encoder_parity(model: VADv2, path: Path, images: np.ndarray) -> EncoderParity:
-    sess = cpu_session(path)
+    sess = ort_session(path)
     names = [o.name for o in sess.get_outputs()]
     with torch.no_grad():
         scene, pred = model.scene_encoder(torch.from_numpy(images))

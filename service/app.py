@@ -224,9 +224,7 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         start = time.perf_counter()
-        state.engine = engine or Engine(
-            settings.model_dir, settings.intra_op_threads, settings.planner_variant, settings.max_batch_size
-        )
+        state.engine = engine or Engine.from_settings(settings)
         warm = state.engine.warm_up(settings.warmup_runs)
         info = state.engine.info
         state.metrics.model_info.info(
@@ -235,6 +233,7 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
                 "version": info.version,
                 "checksum": info.checksum,
                 "planner_variant": state.engine.planner_variant,
+                "execution_provider": state.engine.provider,
             }
         )
         state.batcher = Batcher(
@@ -252,10 +251,11 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
         state.startup_seconds = time.perf_counter() - start
         state.ready = True
         log.info(
-            "serving %s v%s (%s planner) from %s (warm-up %.2f s, ready in %.2f s)",
+            "serving %s v%s (%s planner on %s) from %s (warm-up %.2f s, ready in %.2f s)",
             info.name,
             info.version,
             state.engine.planner_variant,
+            state.engine.provider,
             settings.model_dir,
             warm,
             state.startup_seconds,

@@ -107,9 +107,7 @@ def main(argv: list[str] | None = None) -> int:
     # Loaded here, not in the lifespan: a bad model directory is one line and status 2, as a
     # missing one is, instead of a traceback in uvicorn's lifespan log.
     try:
-        engine = Engine(
-            settings.model_dir, settings.intra_op_threads, settings.planner_variant, settings.max_batch_size
-        )
+        engine = Engine.from_settings(settings)
     except ModelDirError as exc:
         print(f"vadv2-serve: error: {exc}", file=sys.stderr)  # noqa: T201
         return 2

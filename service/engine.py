@@ -12,7 +12,9 @@ import numpy as np
 
 from vadv2.contract.features import FeatureSpec
 from vadv2.contract.manifest import Manifest, ManifestError
-from vadv2.contract.sessions import cpu_session
+from vadv2.contract.sessions import ProviderUnavailable, ort_session
+
+from .settings import Settings
 
 log = logging.getLogger("vadv2.service")
 
@@ -75,7 +77,14 @@ def load_manifest(model_dir: Path) -> ModelInfo:
 
 
 class Engine:
-    def __init__(self, model_dir: Path, threads: int, planner_variant: str = "fp32", max_batch_size: int = 1):
+    def __init__(
+        self,
+        model_dir: Path,
+        threads: int,
+        planner_variant: str = "fp32",
+        max_batch_size: int = 1,
+        provider: str = "cpu",
+    ):
         self.info = load_manifest(model_dir)
         manifest = self.info.manifest
         # Dynamic int8 quantises activations with one scale per batch tensor, so a request's scores
@@ -83,7 +92,9 @@ class Engine:
         batched = max_batch_size > 1
         if planner_variant == "auto":  # the fastest graph that passed its parity gate, else fp32
             passed = [v for v in ("int8", "int8_rerank") if manifest.variant_problem(v) is None]
-            planner_variant = passed[0] if passed and not batched else "fp32"
+            # The int8 graphs are a CPU speed-up: the GPU providers lack their dynamic-quantisation
+            # kernels and would run those nodes on the CPU.
+            planner_variant = passed[0] if passed and not batched and provider == "cpu" else "fp32"
         if planner_variant != "fp32" and batched:
             raise ModelDirError(
                 f"{model_dir}: the {planner_variant} planner's scores depend on the rest of its batch; "
@@ -92,16 +103,28 @@ class Engine:
         problem = manifest.variant_problem(planner_variant)
         if problem:
             raise ModelDirError(f"{model_dir}: {problem}; serve --planner-variant fp32")
-        self.planner_variant = planner_variant
+        self.planner_variant, self.provider = planner_variant, provider
         planner_key = "planner" if planner_variant == "fp32" else f"planner_{planner_variant}"
         try:
-            self.planner = cpu_session(model_dir / manifest.path_of(planner_key), threads)
-            self.encoder = cpu_session(model_dir / manifest.path_of("encoder"), threads)
+            self.planner = ort_session(model_dir / manifest.path_of(planner_key), threads, provider)
+            self.encoder = ort_session(model_dir / manifest.path_of("encoder"), threads, provider)
+        except ProviderUnavailable as exc:
+            raise ModelDirError(f"execution provider {provider}: {exc}") from None
         except Exception as exc:  # onnxruntime raises its own untyped errors for bad graphs
             raise ModelDirError(
                 f"{model_dir}: onnxruntime cannot load the graphs ({str(exc).splitlines()[0][:200]})"
             ) from None
         self.encoder_outputs = [o.name for o in self.encoder.get_outputs()]
+
+    @classmethod
+    def from_settings(cls, settings: Settings) -> Engine:
+        return cls(
+            settings.model_dir,
+            settings.intra_op_threads,
+            settings.planner_variant,
+            settings.max_batch_size,
+            settings.execution_provider,
+        )
 
     def run_planner(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         logits, probs, cand_logits, cand_probs = self.planner.run(None, feeds)

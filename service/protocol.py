@@ -243,6 +243,7 @@ class ModelSummary(BaseModel):
     planner_variant: str = Field(
         description="the planner graph being served: fp32, or a variant that passed its parity gate"
     )
+    execution_provider: str = Field(description="the onnxruntime execution provider: cpu, cuda or tensorrt")
     parity: Parity = Field(
         description="the exporter's figures: each graph against PyTorch, and the variants' gate checks"
     )

@@ -99,6 +99,7 @@ async def model(
         planner_inputs=m.planner.inputs,
         encoder_inputs=m.encoder.inputs,
         planner_variant=st.engine.planner_variant,
+        execution_provider=st.engine.provider,
         parity=m.parity,
         vocabulary=info.vocabulary.tolist() if vocabulary else None,
     )

@@ -35,6 +35,11 @@ class Settings(BaseSettings):
         description="planner graph: fp32, int8, int8_rerank (int8 with its top entries rescored in fp32; both refused unless they passed their parity gate at export), or auto: the fastest that passed, else fp32",
     )
     threads: int = Field(0, ge=0, le=256, description="onnxruntime intra-op threads (0: all cores)")
+    execution_provider: str = Field(
+        "cpu",
+        pattern="^(cpu|cuda|tensorrt)$",
+        description="onnxruntime execution provider: cpu, cuda or tensorrt (the GPU ones need the onnxruntime-gpu wheel; auto then serves fp32)",
+    )
     # 1, measured: the default planner at batch 8 takes 124 ms per sample against 82 ms at batch 1
     # on 2 cores (B x 4096 x D activations fall out of cache), so on CPU batching costs throughput.
     max_batch_size: int = Field(1, ge=1, le=256, description="largest micro-batch")

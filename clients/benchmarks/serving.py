@@ -34,7 +34,7 @@ import numpy as np
 from vadv2_client.loadtest import make_payloads, run_closed, run_open, summarize
 
 from vadv2.contract.manifest import Manifest
-from vadv2.contract.sessions import cpu_session
+from vadv2.contract.sessions import ort_session
 
 NAIVE_APP = textwrap.dedent("""
     import os, torch, numpy as np
@@ -76,14 +76,14 @@ LITSERVE_APP = textwrap.dedent("""
     from pathlib import Path
     import litserve as ls, numpy as np
     from vadv2.contract.manifest import Manifest
-    from vadv2.contract.sessions import cpu_session
+    from vadv2.contract.sessions import ort_session
 
     class Planner(ls.LitAPI):
         def setup(self, device):
             model_dir = Path(os.environ["MODEL_DIR"])
             manifest = Manifest.load(model_dir)
             self.config = manifest.config
-            self.sess = cpu_session(model_dir / manifest.path_of(os.environ["PLANNER_KEY"]), int(os.environ["THREADS"]))
+            self.sess = ort_session(model_dir / manifest.path_of(os.environ["PLANNER_KEY"]), int(os.environ["THREADS"]))
             self.vocabulary = np.load(model_dir / manifest.files["vocabulary"].path)
 
         def decode_request(self, request):  # LitServe passes the parsed JSON body as `request`
@@ -150,7 +150,7 @@ def bare(model_dir: Path, key: str, threads: int, duration: float, rates: list[f
 
     manifest = Manifest.load(model_dir)
     c = manifest.config
-    sess = cpu_session(model_dir / manifest.path_of(key), threads)
+    sess = ort_session(model_dir / manifest.path_of(key), threads)
     rng = np.random.default_rng(0)
     feeds = {
         "navi": np.eye(len(c.navi_classes), dtype=np.float32)[:1],

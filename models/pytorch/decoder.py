@@ -41,7 +41,7 @@ class CrossAttention(nn.Module):
         n = x.shape[-2]
         h, dh = self.num_heads, d // self.num_heads
         tokens = torch.cat([self.null_kv.expand(b, 1, d), tokens], dim=1)  # (B, 1+M, D)
-        valid = torch.cat([torch.ones_like(mask[:, :1]), mask], dim=1)  # (B, 1+M)
+        valid = torch.cat([mask.new_ones((b, 1)), mask], dim=1)  # (B, 1+M); also for M = 0
         q = self.q(x).view(*x.shape[:-2], n, h, dh).transpose(-2, -3)  # (B, H, N, dh) or (H, N, dh)
         k, v = self.kv(tokens).view(b, -1, 2, h, dh).permute(2, 0, 3, 1, 4)  # 2 x (B, H, 1+M, dh)
         # Padding as an additive bias of 0 / -inf built on the small (B, 1+M) mask: exactly a masked

@@ -185,10 +185,12 @@ def test_int8_rerank_scores_its_top_entries_and_the_candidates_in_fp32(tiny_mode
     specs = planner_inputs(model), planner_outputs(model)
     export_graph(PlannerGraph(model), example, *specs, tmp_path / "fp32.onnx")
     export_graph(RerankPlannerGraph(model, k=8), example, *specs, tmp_path / "fused.onnx")
-    quantize_first_pass(tmp_path / "fused.onnx", tmp_path / "int8_rerank.onnx")
+    quantize_first_pass(tmp_path / "fused.onnx", tmp_path / "int8_rerank.onnx", model.config.vocab_size)
     graph = onnx.load(str(tmp_path / "int8_rerank.onnx")).graph
-    # Both passes, one quantised:
+    # Both passes, one quantised; the score head's last (D -> 1) product stays fp32 in both.
     assert {"MatMulInteger", "MatMul", "TopK"} <= {n.op_type for n in graph.node}
+    quantised = [n.name for n in graph.node if n.op_type == "MatMulInteger"]
+    assert any("ffn" in q for q in quantised) and not any("score.2" in q for q in quantised), quantised
     # The k entries' planning tokens are gathered, not encoded again: sinusoids see candidates only.
     names = {i.name for i in graph.input}
     for node in (n for n in graph.node if n.op_type in ("Sin", "Cos")):

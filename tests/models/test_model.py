@@ -28,7 +28,12 @@ def test_fully_masked_group_is_defined(tiny_model, tiny):
     masks = {**scene.masks, "agent": torch.zeros_like(scene.masks["agent"])}
     with torch.no_grad():
         logits = tiny_model.planner(SceneTokens(scene.tokens, masks), navi, ego).logits
+        # An empty group (M = 0) means the same as a fully masked one: only the null token is attended.
+        tokens = {**scene.tokens, "agent": scene.tokens["agent"][:, :0]}
+        empty = {**scene.masks, "agent": scene.masks["agent"][:, :0]}
+        no_agents = tiny_model.planner(SceneTokens(tokens, empty), navi, ego).logits
     assert torch.isfinite(logits).all()
+    torch.testing.assert_close(no_agents, logits, rtol=1e-5, atol=1e-5)
 
 
 def test_each_trajectory_is_scored_independently(tiny_model, tiny):

@@ -104,3 +104,21 @@ def test_serve_help_shows_the_defaults(capsys):
     assert "(default 0.15; env VADV2_CONFIDENCE_THRESHOLD)" in text
     assert "(default json; env VADV2_LOG_FORMAT)" in text
     assert text.count("(default ") == len(Settings.model_fields)
+
+
+@pytest.mark.skipif(
+    "CUDAExecutionProvider" in __import__("onnxruntime").get_available_providers(), reason="a GPU build"
+)
+def test_serving_on_a_provider_this_build_lacks_is_one_line_at_start_up(tiny_model_dir, capsys):
+    from vadv2.service.cli import main
+
+    assert main(["--model-dir", str(tiny_model_dir), "--execution-provider", "cuda"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "execution provider cuda" in err and "CUDAExecutionProvider" in err, err
+
+
+def test_an_unknown_execution_provider_is_refused_by_the_settings(tiny_model_dir, capsys):
+    from vadv2.service.cli import main
+
+    assert main(["--model-dir", str(tiny_model_dir), "--execution-provider", "gpu"]) == 2
+    assert "execution_provider" in capsys.readouterr().err
