@@ -8,11 +8,13 @@
 a generic peer on the same graph, (3) a plain FastAPI endpoint running the PyTorch checkpoint
 eagerly per request (the naive baseline a user would write), (4) the bare onnxruntime planner
 session called in-process on the same inputs (the limit). Every engine runs the same planner
-variant (--planner-variant, fp32 by default). Each server gets a closed loop at concurrency 1
+variant (--planner-variant, fp32 by default). Each engine gets a closed loop at concurrency 1
 (the serving overhead: throughput and p50 against the bare session's), a closed loop at
---concurrency (saturation), and open loops at 50 % and 80 % of (1)'s saturation rate. Ratios are
-to (4). Needs the train/export extras (torch) for (3) and the `benchmark` extra (litserve) for
-(2); a benchmark, not a test.
+--concurrency (saturation), and open loops at 50 % and 80 % of (1)'s saturation rate. All servers
+stay up and every load is split into --turns short turns taken in rotation, so the engines share
+the machine's slow and fast spells (run one after another, the bare session moved 16.6 to 21.6
+plans/s between runs here). Ratios are to (4). Needs the train/export extras (torch) for (3) and
+the `benchmark` extra (litserve) for (2); a benchmark, not a test.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import contextlib
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import textwrap
@@ -114,6 +117,17 @@ LITSERVE_APP = textwrap.dedent("""
 """)
 
 
+BARE = "bare onnxruntime in-process"
+
+
+def check_free(port: int) -> None:
+    """A server left over on a port would answer for the one this run starts (which then fails
+    to bind): refuse to measure it."""
+    with socket.socket() as sock:
+        if sock.connect_ex(("127.0.0.1", port)) == 0:
+            raise SystemExit(f"serving.py: port {port} is already in use; stop what listens there first")
+
+
 def wait_ready(url: str, proc: subprocess.Popen, path: str) -> None:
     end = time.monotonic() + 120
     while time.monotonic() < end:
@@ -129,63 +143,59 @@ def wait_ready(url: str, proc: subprocess.Popen, path: str) -> None:
     raise RuntimeError(f"{url} never became ready")
 
 
-def load_server(
-    url: str, payloads: list, duration: float, rates: list[float] | None, concurrency: int
-) -> dict:
-    one = summarize(*asyncio.run(run_closed(url, payloads, 1, duration, 10**6, 30.0)), None)
-    sat = summarize(*asyncio.run(run_closed(url, payloads, concurrency, duration, 10**6, 30.0)), None)
-    out = {
-        "c1_rps": one["throughput_rps"],
-        "c1": one,
-        "saturation_rps": sat["throughput_rps"],
-        "saturation": sat,
-    }
-    for r in rates or [0.5 * sat["throughput_rps"], 0.8 * sat["throughput_rps"]]:
-        out[f"open_{r:.1f}"] = summarize(*asyncio.run(run_open(url, payloads, r, duration, 10**6, 30.0)), r)
-    return out
+class Bare:
+    """The planner session in-process, one request at a time, on the service's inputs: the limit."""
 
+    def __init__(self, model_dir: Path, key: str, threads: int):
+        manifest = Manifest.load(model_dir)
+        c = manifest.config
+        self.sess = ort_session(model_dir / manifest.path_of(key), threads)
+        rng = np.random.default_rng(0)
+        self.feeds = {
+            "navi": np.eye(len(c.navi_classes), dtype=np.float32)[:1],
+            "ego_state": np.array([[22.0] + [0.0] * (len(c.ego_state_fields) - 1)], np.float32),
+            "candidates": np.zeros((1, 0, c.num_waypoints, 2), np.float32),
+        }
+        for g in c.active_groups:
+            self.feeds[f"{g.name}_tokens"] = rng.normal(size=(1, g.size, c.d_model)).astype(np.float32)
+            self.feeds[f"{g.name}_mask"] = np.ones((1, g.size), bool)
+        for _ in range(5):
+            self.sess.run(None, self.feeds)
 
-def bare(model_dir: Path, key: str, threads: int, duration: float, rates: list[float]) -> dict:
-    """The planner session in-process, one request at a time, on the service's inputs."""
+    def closed(self, duration: float) -> tuple[list, float]:
+        """Back to back: at any concurrency, one request at a time is what one session does."""
+        results, t0 = [], time.perf_counter()
+        while time.perf_counter() - t0 < duration:
+            t = time.perf_counter()
+            self.sess.run(None, self.feeds)
+            results.append((time.perf_counter() - t, "ok", None))
+        return results, time.perf_counter() - t0
 
-    manifest = Manifest.load(model_dir)
-    c = manifest.config
-    sess = ort_session(model_dir / manifest.path_of(key), threads)
-    rng = np.random.default_rng(0)
-    feeds = {
-        "navi": np.eye(len(c.navi_classes), dtype=np.float32)[:1],
-        "ego_state": np.array([[22.0] + [0.0] * (len(c.ego_state_fields) - 1)], np.float32),
-        "candidates": np.zeros((1, 0, c.num_waypoints, 2), np.float32),
-    }
-    for g in c.active_groups:
-        feeds[f"{g.name}_tokens"] = rng.normal(size=(1, g.size, c.d_model)).astype(np.float32)
-        feeds[f"{g.name}_mask"] = np.ones((1, g.size), bool)
-    for _ in range(5):
-        sess.run(None, feeds)
-    times, t0 = [], time.perf_counter()
-    while time.perf_counter() - t0 < duration:
-        t = time.perf_counter()
-        sess.run(None, feeds)
-        times.append(time.perf_counter() - t)
-    rps = len(times) / (time.perf_counter() - t0)
-    c1 = {"p50_ms": float(np.percentile(times, 50) * 1000), "p99_ms": float(np.percentile(times, 99) * 1000)}
-    out = {"c1_rps": rps, "c1": c1, "saturation_rps": rps}  # one request at a time is its saturation
-    for rate in rates:  # open loop, one server thread: latency from each scheduled arrival
-        n, start, lat = int(rate * duration), time.perf_counter(), []
-        for i in range(n):
-            scheduled = start + i / rate
+    def open(self, rate: float, duration: float) -> tuple[list, float]:
+        """Arrivals at `rate`, served in order: latency from each scheduled arrival."""
+        results, t0 = [], time.perf_counter()
+        for i in range(int(rate * duration)):
+            scheduled = t0 + i / rate
             now = time.perf_counter()
             if now < scheduled:
                 time.sleep(scheduled - now)
-            sess.run(None, feeds)
-            lat.append(time.perf_counter() - scheduled)
-        arr = np.array(lat) * 1000
-        out[f"open_{rate:.1f}"] = {
-            "p50_ms": float(np.percentile(arr, 50)),
-            "p99_ms": float(np.percentile(arr, 99)),
-            "requests": n,
-        }
-    return out
+            self.sess.run(None, self.feeds)
+            results.append((time.perf_counter() - scheduled, "ok", None))
+        return results, time.perf_counter() - t0
+
+
+def in_turns(loads: dict, seconds: float, turns: int, offered: float | None) -> dict[str, dict]:
+    """Runs each load (name -> fn(duration) -> (results, wall)) for seconds / turns, in rotation,
+    `turns` times, and summarises each over all its turns: a slow spell of the shared machine
+    falls on every engine alike instead of on whichever ran then."""
+    results: dict[str, list] = {name: [] for name in loads}
+    walls = dict.fromkeys(loads, 0.0)
+    for _ in range(turns):
+        for name, fn in loads.items():
+            got, wall = fn(seconds / turns)
+            results[name] += got
+            walls[name] += wall
+    return {name: summarize(results[name], walls[name], offered) for name in loads}
 
 
 def start(cmd: list[str], env: dict, log: Path) -> subprocess.Popen:
@@ -204,22 +214,18 @@ def stop(proc: subprocess.Popen) -> None:
     proc.wait()
 
 
-def serve(cmd: list[str], env: dict, url: str, ready: str, payloads: list, args, rates, log: Path) -> dict:
-    """Starts one server, loads it (closed loop, then the open loops at `rates`), stops it."""
-    proc = start(cmd, env, log)
-    try:
-        wait_ready(url, proc, ready)
-        return load_server(url, payloads, args.duration, rates, args.concurrency)
-    finally:
-        stop(proc)
-
-
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--model-dir", required=True)
     p.add_argument("--checkpoint", required=True)
     p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--duration", type=float, default=15.0)
+    p.add_argument(
+        "--duration",
+        type=float,
+        default=12.0,
+        help="seconds per engine and load, over all turns (default 12)",
+    )
+    p.add_argument("--turns", type=int, default=4, help="turns the load is split into (default 4)")
     p.add_argument("--concurrency", type=int, default=8)
     p.add_argument("--out", default="runs/serving.json", help="JSON figures (default runs/serving.json)")
     p.add_argument("--no-litserve", action="store_true", help="skip the LitServe peer")
@@ -245,45 +251,86 @@ def main() -> int:
     ours = [sys.executable, "-m", "vadv2.service.cli", "--model-dir", args.model_dir, "--port", str(port)]
     ours += ["--threads", str(args.threads), "--log-level", "warning", "--max-queue-size", "1000"]
     ours += ["--planner-variant", args.planner_variant]  # the graph the peers and the bare session run
-    results = {}
     folder = Path(args.out).resolve().parent
     folder.mkdir(parents=True, exist_ok=True)
-    proc = start(ours, env, folder / "vadv2-serve.log")
-    try:
-        wait_ready(url, proc, "/readyz")
-        info = httpx.get(url + "/model").json()
-        results["vadv2-serve (safetensors)"] = load_server(
-            url, make_payloads(info, "binary", None), args.duration, None, args.concurrency
-        )
-        sat = results["vadv2-serve (safetensors)"]["saturation_rps"]
-        rates = [0.5 * sat, 0.8 * sat]
-        json_payloads = make_payloads(info, "json", None)
-        results["vadv2-serve (JSON base64)"] = load_server(
-            url, json_payloads, args.duration, rates, args.concurrency
-        )
-    finally:
-        stop(proc)
+    servers = {"vadv2-serve": ([*ours], "/readyz", url)}
     peers = [("naive FastAPI + PyTorch eager", "vadv2_naive_torch_app.py", NAIVE_APP)]
     if not args.no_litserve:
-        peers.insert(0, ("LitServe, same planner.onnx", "vadv2_litserve_app.py", LITSERVE_APP))
+        peers.insert(0, ("LitServe, same planner graph", "vadv2_litserve_app.py", LITSERVE_APP))
+    apps = []
     for i, (name, file, source) in enumerate(peers, 1):
         app, peer_port = folder / file, str(port + i)
         app.write_text(source)
+        apps.append(app)
         if source is NAIVE_APP:
             cmd = [sys.executable, "-m", "uvicorn", "--app-dir", str(folder), f"{app.stem}:app"]
-            cmd, ready = [*cmd, "--port", peer_port, "--log-level", "warning"], "/model"
+            servers[name] = (
+                [*cmd, "--port", peer_port, "--log-level", "warning"],
+                "/model",
+                f"http://127.0.0.1:{peer_port}",
+            )
         else:
-            cmd, ready = [sys.executable, str(app), peer_port], "/health"
-        try:
-            peer_url, log = f"http://127.0.0.1:{peer_port}", folder / f"{app.stem}.log"
-            results[name] = serve(cmd, env, peer_url, ready, json_payloads, args, rates, log)
-        finally:
+            servers[name] = (
+                [sys.executable, str(app), peer_port],
+                "/health",
+                f"http://127.0.0.1:{peer_port}",
+            )
+    # All servers stay up (idle ones cost nothing) and are loaded in turns with the bare session.
+    for i in range(len(servers)):
+        check_free(port + i)
+    procs = {}
+    try:
+        for name, (cmd, _, _) in servers.items():
+            procs[name] = start(cmd, env, folder / f"{name.split()[0].strip(',').lower()}.log")
+        for name, (_, ready, server_url) in servers.items():
+            wait_ready(server_url, procs[name], ready)
+        info = httpx.get(url + "/model").json()
+        binary, json_body = make_payloads(info, "binary", None), make_payloads(info, "json", None)
+        targets = {
+            "vadv2-serve (safetensors)": (url, binary),
+            "vadv2-serve (JSON base64)": (url, json_body),
+        }
+        targets.update({name: (servers[name][2], json_body) for name, *_ in peers})
+        engine = Bare(Path(args.model_dir), key, args.threads)
+
+        def closed(concurrency: int) -> dict:
+            loads = {
+                name: (lambda d, u=u, pl=pl: asyncio.run(run_closed(u, pl, concurrency, d, 10**6, 30.0)))
+                for name, (u, pl) in targets.items()
+            }
+            loads[BARE] = engine.closed
+            return in_turns(loads, args.duration, args.turns, None)
+
+        one, sat = closed(1), closed(args.concurrency)
+        ours_sat = sat["vadv2-serve (safetensors)"]["throughput_rps"]
+        rates = [0.5 * ours_sat, 0.8 * ours_sat]
+        opened = {}
+        for rate in rates:
+            loads = {
+                name: (lambda d, u=u, pl=pl, r=rate: asyncio.run(run_open(u, pl, r, d, 10**6, 30.0)))
+                for name, (u, pl) in targets.items()
+            }
+            loads[BARE] = lambda d, r=rate: engine.open(r, d)
+            opened[rate] = in_turns(loads, args.duration, args.turns, rate)
+    finally:
+        for proc in procs.values():
+            stop(proc)
+        for app in apps:
             app.unlink(missing_ok=True)
-    results["bare onnxruntime in-process"] = bare(
-        Path(args.model_dir), key, args.threads, args.duration, rates
+    results = {
+        name: {
+            "c1_rps": one[name]["throughput_rps"],
+            "c1": one[name],
+            "saturation_rps": sat[name]["throughput_rps"],
+            "saturation": sat[name],
+            **{f"open_{r:.1f}": opened[r][name] for r in rates},
+        }
+        for name in one
+    }
+    limit = results[BARE]
+    print(
+        f"planner variant: {args.planner_variant}; {args.turns} turns of {args.duration / args.turns:.1f} s per engine and load"
     )
-    limit = results["bare onnxruntime in-process"]
-    print(f"planner variant: {args.planner_variant}")
     print(
         f"{'server':<32} {'c=1 req/s':>9} {'x bare':>7} {'c=1 p50':>8} {'- bare':>7} {'sat. req/s':>10} {'x bare':>7}   "
         + "   ".join(f"p50/p99 @{r:.1f} rps (x bare)" for r in rates)
