@@ -26,7 +26,7 @@ import torch
 from onnx import TensorProto, helper
 from torch.utils.flop_counter import FlopCounterMode
 
-from vadv2.contract.manifest import Manifest
+from vadv2.contract.manifest import QUANTISED_VARIANTS, Manifest, planner_key
 from vadv2.contract.sessions import PROVIDERS, ort_session
 from vadv2.models.checkpoint import load_checkpoint
 from vadv2.models.scene_tokens import SceneTokens
@@ -134,9 +134,9 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         peak = matmul_peak_gflops(args.threads, Path(tmp), args.runs, args.provider)
     engines = {"onnxruntime fp32": manifest.path_of("planner")}
-    for variant in ("int8", "int8_rerank"):
-        if f"planner_{variant}" in manifest.files:
-            engines[f"onnxruntime {variant}"] = manifest.path_of(f"planner_{variant}")
+    for variant in QUANTISED_VARIANTS:
+        if planner_key(variant) in manifest.files:
+            engines[f"onnxruntime {variant}"] = manifest.path_of(planner_key(variant))
     if args.reference:
         engines["reference graph"] = Path(args.reference).resolve()
     rows = []

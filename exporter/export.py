@@ -24,11 +24,13 @@ import torch
 
 from vadv2.contract.manifest import (
     DEFAULT_CONFIDENCE_THRESHOLD,
+    QUANTISED_VARIANTS,
     FileEntry,
     GraphSpec,
     Manifest,
     Parity,
     SourceCheckpoint,
+    planner_key,
     sha256_file,
 )
 from vadv2.contract.sessions import ort_session
@@ -157,7 +159,8 @@ def quantize_first_pass(src: Path, dst: Path, vocab_size: int) -> None:
     ]
     if not nodes:  # quantize_dynamic reads an empty list as "quantise everything"
         raise ValueError(f"{src}: no first-pass MatMul found before the TopK")
-    shared = {i for n in graph.node if n.name in set(nodes) for i in n.input if i in inits}
+    quantised = set(nodes)
+    shared = {i for n in graph.node if n.name in quantised for i in n.input if i in inits}
     for node in graph.node:
         if node.name in exact:
             for j, name in enumerate(node.input):
@@ -260,12 +263,12 @@ def _gated_variants(
     quantize_first_pass(fused, target / "planner.int8_rerank.onnx", model.config.vocab_size)
     fused.unlink()
     out = {"rerank_k": min(RERANK_K, model.config.vocab_size)}
-    for variant in ("int8", "int8_rerank"):
+    for variant in QUANTISED_VARIANTS:
         name = f"planner.{variant}.onnx"
         figures = planner_parity(model, ort_session(target / name), name, *inputs, False, threshold)
         failures = figures.gate_failures()
         if not failures or force:
-            files[f"planner_{variant}"] = name
+            files[planner_key(variant)] = name
             figures = figures.model_copy(update={"forced": bool(failures)})
         else:
             (target / name).unlink()

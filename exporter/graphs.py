@@ -194,9 +194,8 @@ class RerankPlannerGraph(nn.Module):
     def __init__(self, model: VADv2, k: int = RERANK_K):
         super().__init__()
         self.first = PlannerGraph(model)
-        self.exact = (
-            model.planner
-        )  # the same weights; quantize_first_pass tells the passes apart by graph position
+        # The same module scores both passes; quantize_first_pass tells them apart by graph position.
+        self.exact = self.first.planner
         self.k = min(k, model.config.vocab_size)
         self.groups = self.first.groups
 

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from vadv2.contract.features import FeatureSpec
-from vadv2.contract.manifest import Manifest, ManifestError
+from vadv2.contract.manifest import QUANTISED_VARIANTS, Manifest, ManifestError, planner_key
 from vadv2.contract.sessions import ProviderUnavailable, ort_session
 
 from .settings import Settings
@@ -91,7 +91,7 @@ class Engine:
         # would move with its batch neighbours and its padding: the gate measured it alone.
         batched = max_batch_size > 1
         if planner_variant == "auto":  # the fastest graph that passed its parity gate, else fp32
-            passed = [v for v in ("int8", "int8_rerank") if manifest.variant_problem(v) is None]
+            passed = [v for v in QUANTISED_VARIANTS if manifest.variant_problem(v) is None]
             # The int8 graphs are a CPU speed-up: the GPU providers lack their dynamic-quantisation
             # kernels and would run those nodes on the CPU.
             planner_variant = passed[0] if passed and not batched and provider == "cpu" else "fp32"
@@ -104,9 +104,10 @@ class Engine:
         if problem:
             raise ModelDirError(f"{model_dir}: {problem}; serve --planner-variant fp32")
         self.planner_variant, self.provider = planner_variant, provider
-        planner_key = "planner" if planner_variant == "fp32" else f"planner_{planner_variant}"
         try:
-            self.planner = ort_session(model_dir / manifest.path_of(planner_key), threads, provider)
+            self.planner = ort_session(
+                model_dir / manifest.path_of(planner_key(planner_variant)), threads, provider
+            )
             self.encoder = ort_session(model_dir / manifest.path_of("encoder"), threads, provider)
         except ProviderUnavailable as exc:
             raise ModelDirError(f"execution provider {provider}: {exc}") from None

@@ -36,7 +36,7 @@ import httpx
 import numpy as np
 from vadv2_client.loadtest import make_payloads, run_closed, run_open, summarize
 
-from vadv2.contract.manifest import Manifest
+from vadv2.contract.manifest import Manifest, planner_key
 from vadv2.contract.sessions import ort_session
 
 NAIVE_APP = textwrap.dedent("""
@@ -78,7 +78,7 @@ LITSERVE_APP = textwrap.dedent("""
     import base64, os, sys
     from pathlib import Path
     import litserve as ls, numpy as np
-    from vadv2.contract.manifest import Manifest
+    from vadv2.contract.manifest import Manifest, planner_key
     from vadv2.contract.sessions import ort_session
 
     class Planner(ls.LitAPI):
@@ -236,7 +236,7 @@ def main() -> int:
         help="the planner graph every onnxruntime engine runs (default fp32)",
     )
     args = p.parse_args()
-    key = "planner" if args.planner_variant == "fp32" else f"planner_{args.planner_variant}"
+    key = planner_key(args.planner_variant)
     if key not in Manifest.load(Path(args.model_dir)).files:
         p.error(f"{args.model_dir} has no {args.planner_variant} planner (its manifest lists none)")
     env = {

@@ -109,6 +109,15 @@ FileKey = Literal[
 # collisions within a 20 % fallback budget, then the least fallback, gives 0.11.
 DEFAULT_CONFIDENCE_THRESHOLD = 0.11
 NEAR_TIE = 0.95
+# The quantised planner variants, fastest first: `auto` serves the first that passed its gate.
+QUANTISED_VARIANTS = ("int8", "int8_rerank")
+
+
+def planner_key(variant: str) -> str:
+    """The FileKey of a planner variant's graph: planner for fp32, planner_<variant> otherwise."""
+    return "planner" if variant == "fp32" else f"planner_{variant}"
+
+
 GATE = {
     "near_tie_agreement": (">=", 0.995),
     "delta_top1_probability_p99": ("<=", 0.01),
@@ -188,7 +197,7 @@ class Manifest(_Strict):
         failures = figures.gate_failures()
         if failures:
             return f"the {variant} planner fails the parity gate ({'; '.join(failures)}, on {figures.samples} {self.parity.source})"
-        if f"planner_{variant}" not in self.files:
+        if planner_key(variant) not in self.files:
             return f"no {variant} planner file in this export"
         return None
 
