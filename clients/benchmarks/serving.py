@@ -13,7 +13,9 @@ variant (--planner-variant, fp32 by default). Each engine gets a closed loop at 
 --concurrency (saturation), and open loops at 50 % and 80 % of (1)'s saturation rate. All servers
 stay up and every load is split into --turns short turns taken in rotation, so the engines share
 the machine's slow and fast spells (run one after another, the bare session moved 16.6 to 21.6
-plans/s between runs here). Ratios are to (4). Needs the train/export extras (torch) for (3) and
+plans/s between runs here). Ratios are to (4). The closed loops go through httpx (as the SDK) or,
+with --client raw, bare HTTP/1.1 keep-alive connections (the client library's cost left out); the
+open loops always through httpx. Needs the train/export extras (torch) for (3) and
 the `benchmark` extra (litserve) for (2); a benchmark, not a test.
 """
 
@@ -34,7 +36,7 @@ from pathlib import Path
 
 import httpx
 import numpy as np
-from vadv2_client.loadtest import make_payloads, run_closed, run_open, summarize
+from vadv2_client.loadtest import make_payloads, run_closed, run_closed_raw, run_open, summarize
 
 from vadv2.contract.manifest import Manifest, planner_key
 from vadv2.contract.sessions import ort_session
@@ -235,6 +237,13 @@ def main() -> int:
         choices=["fp32", "int8", "int8_rerank"],
         help="the planner graph every onnxruntime engine runs (default fp32)",
     )
+    p.add_argument(
+        "--client",
+        default="httpx",
+        choices=["httpx", "raw"],
+        help="closed-loop client for every server: httpx (as the SDK) or bare HTTP/1.1 over asyncio "
+        "streams, which leaves the client library's own cost out (default httpx)",
+    )
     args = p.parse_args()
     key = planner_key(args.planner_variant)
     if key not in Manifest.load(Path(args.model_dir)).files:
@@ -293,9 +302,11 @@ def main() -> int:
         targets.update({name: (servers[name][2], json_body) for name, *_ in peers})
         engine = Bare(Path(args.model_dir), key, args.threads)
 
+        closed_loop = run_closed_raw if args.client == "raw" else run_closed
+
         def closed(concurrency: int) -> dict:
             loads = {
-                name: (lambda d, u=u, pl=pl: asyncio.run(run_closed(u, pl, concurrency, d, 10**6, 30.0)))
+                name: (lambda d, u=u, pl=pl: asyncio.run(closed_loop(u, pl, concurrency, d, 10**6, 30.0)))
                 for name, (u, pl) in targets.items()
             }
             loads[BARE] = engine.closed
@@ -329,7 +340,7 @@ def main() -> int:
     }
     limit = results[BARE]
     print(
-        f"planner variant: {args.planner_variant}; {args.turns} turns of {args.duration / args.turns:.1f} s per engine and load"
+        f"planner variant: {args.planner_variant}; closed loops through {args.client}; {args.turns} turns of {args.duration / args.turns:.1f} s per engine and load"
     )
     print(
         f"{'server':<32} {'c=1 req/s':>9} {'x bare':>7} {'c=1 p50':>8} {'- bare':>7} {'sat. req/s':>10} {'x bare':>7}   "
@@ -350,7 +361,12 @@ def main() -> int:
             f"{p50 - limit['c1']['p50_ms']:>+5.1f}ms {r['saturation_rps']:>10.1f} "
             f"{r['saturation_rps'] / limit['saturation_rps']:>7.2f}   " + "   ".join(cells)
         )
-    figures = {"planner_variant": args.planner_variant, "rates": rates, "results": results}
+    figures = {
+        "planner_variant": args.planner_variant,
+        "client": args.client,
+        "rates": rates,
+        "results": results,
+    }
     Path(args.out).write_text(json.dumps(figures, indent=2))
     return 0
 

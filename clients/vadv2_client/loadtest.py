@@ -100,6 +100,11 @@ def server_breakdown(before: dict, after: dict) -> dict[str, float]:
     return out
 
 
+def outcome(status: int) -> str:
+    """How a response is counted: ok, the overload/deadline statuses by number, others by class."""
+    return "ok" if status == 200 else str(status) if status in (429, 503, 504) else f"{status // 100}xx"
+
+
 async def _one(
     http: httpx.AsyncClient, url: str, payload, start: float, results: list, timeout: float
 ) -> None:
@@ -107,13 +112,7 @@ async def _one(
     try:
         r = await http.post(url + "/plan", content=payload.content, headers=payload.headers, timeout=timeout)
         instance = r.headers.get("x-vadv2-instance")
-        kind = (
-            "ok"
-            if r.status_code == 200
-            else str(r.status_code)
-            if r.status_code in (429, 503, 504)
-            else f"{r.status_code // 100}xx"
-        )
+        kind = outcome(r.status_code)
     except httpx.TimeoutException:
         kind = "timeout"
     except httpx.TransportError:
@@ -159,6 +158,70 @@ async def run_closed(
         return results, time.perf_counter() - t0
 
 
+async def run_closed_raw(
+    url: str, payloads: list, concurrency: int, duration: float, max_requests: int, timeout: float
+) -> tuple[list, float]:
+    """The closed loop over bare HTTP/1.1 keep-alive connections (asyncio streams, each request's
+    bytes built once, the response read by its Content-Length): what the server costs without an
+    HTTP client library's own per-request work. A timed-out or broken connection is counted and
+    replaced."""
+    where = urlparse(url)
+    requests = [
+        b"".join(
+            [
+                f"POST /plan HTTP/1.1\r\nhost: {where.netloc}\r\ncontent-length: {len(p.content)}\r\n".encode(),
+                *(f"{k}: {v}\r\n".encode() for k, v in p.headers.items()),
+                b"\r\n",
+                p.content,
+            ]
+        )
+        for p in payloads
+    ]
+    results: list = []
+    t0 = time.perf_counter()
+
+    async def worker(first: int) -> None:
+        conn: tuple[asyncio.StreamReader, asyncio.StreamWriter] | None = None
+        try:
+            for i in range(first, max_requests, concurrency):
+                if time.perf_counter() - t0 > duration:
+                    return
+                start, instance = time.perf_counter(), None
+                try:
+                    if conn is None:
+                        conn = await asyncio.open_connection(where.hostname, where.port)
+                    conn[1].write(requests[i % len(requests)])
+                    status, instance = await asyncio.wait_for(_read_response(conn[0]), timeout)
+                    kind = outcome(status)
+                except (TimeoutError, OSError, asyncio.IncompleteReadError, ValueError, IndexError) as exc:
+                    kind = "timeout" if isinstance(exc, TimeoutError) else "connection"
+                    if conn is not None:
+                        conn[1].close()
+                    conn = None
+                results.append((time.perf_counter() - start, kind, instance))
+        finally:
+            if conn is not None:
+                conn[1].close()
+
+    await asyncio.gather(*(worker(i) for i in range(concurrency)))
+    return results, time.perf_counter() - t0
+
+
+async def _read_response(reader: asyncio.StreamReader) -> tuple[int, str | None]:
+    """(status, x-vadv2-instance) of one response; the body is read and dropped."""
+    status = int((await reader.readline()).split()[1])
+    length, instance = 0, None
+    while (line := await reader.readline()) not in (b"\r\n", b""):
+        name, _, value = line.partition(b":")
+        name = name.strip().lower()
+        if name == b"content-length":
+            length = int(value)
+        elif name == b"x-vadv2-instance":
+            instance = value.strip().decode()
+    await reader.readexactly(length)
+    return status, instance
+
+
 def summarize(results: list, wall: float, offered: float | None) -> dict:
     lat = np.array([t for t, k, _ in results if k == "ok"]) * 1000
     errors: dict[str, int] = {}
@@ -190,8 +253,9 @@ def run_point(args, payloads: list, level: float) -> dict:
             run_open(args.url, payloads, level, args.duration, args.max_requests, args.timeout)
         )
     else:
+        closed = run_closed_raw if args.client == "raw" else run_closed
         results, wall = asyncio.run(
-            run_closed(args.url, payloads, int(level), args.duration, args.max_requests, args.timeout)
+            closed(args.url, payloads, int(level), args.duration, args.max_requests, args.timeout)
         )
     report = summarize(results, wall, level if args.mode == "open" else None)
     report.update(level=level, server=server_breakdown(before, scrape(args.url)))
@@ -242,7 +306,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", help="write the JSON report here")
     p.add_argument("--plot", help="write a latency-vs-load PNG here (needs the plot extra: matplotlib)")
     p.add_argument("--allow-remote", action="store_true", help="allow a non-loopback target")
+    p.add_argument(
+        "--client",
+        choices=["httpx", "raw"],
+        default="httpx",
+        help="closed loop: httpx (as the SDK) or bare HTTP/1.1 keep-alive connections, which leave the "
+        "client library's own per-request cost out of the figures (default httpx)",
+    )
     args = p.parse_args(argv)
+    if args.client == "raw" and args.mode == "open":
+        p.error("--client raw runs closed loops only (--mode closed)")
     # Checked now, not when the plot is drawn: that is after the whole sweep has run.
     if args.plot and importlib.util.find_spec("matplotlib") is None:
         print(
@@ -279,6 +352,7 @@ def main(argv: list[str] | None = None) -> int:
         "url": args.url,
         "mode": args.mode,
         "payload": args.payload,
+        "client": args.client,
         "duration_s": args.duration,
         "points": points,
     }

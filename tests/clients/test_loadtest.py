@@ -1,8 +1,13 @@
+import asyncio
 import json
+import socket
 import sys
 
 import httpx
+import pytest
+from vadv2_client.client import _Call
 from vadv2_client.loadtest import main as loadtest
+from vadv2_client.loadtest import run_closed_raw
 
 
 def test_open_and_closed_loop_reports(live_server, tiny_data, tmp_path):
@@ -79,3 +84,33 @@ def test_plot_without_matplotlib_fails_before_the_sweep(monkeypatch, capsys):
         capsys.readouterr().err
         == 'vadv2-loadtest: error: --plot needs matplotlib: pip install -e "clients[plot]"\n'
     )
+
+
+def test_raw_client_closed_loop(live_server, tmp_path):
+    out = tmp_path / "raw.json"
+    args = ["--url", live_server.url, "--mode", "closed", "--client", "raw", "--concurrency", "2"]
+    args += ["--duration", "2", "--max-requests", "20", "--payload", "json", "--out", str(out)]
+    assert loadtest(args) == 0
+    point = json.loads(out.read_text())["points"][0]
+    # Both connections stay open for every request and each answer is read whole: 20 of 20 ok.
+    assert point["requests"] == point["ok"] == 20 and point["errors"] == {}
+    assert sum(point["instances"].values()) == 20
+    assert point["server"]["inference_planner_mean_ms"] > 0
+
+
+def test_raw_client_counts_refusals_and_dead_connections(live_server):
+    bad = [_Call(b'{"navi": "fly"}', {"content-type": "application/json"})]
+    results, _ = asyncio.run(run_closed_raw(live_server.url, bad, 1, 10.0, 3, 5.0))
+    # A 422 keeps the connection: three answers on it, each counted as a client error.
+    assert [kind for _, kind, _ in results] == ["4xx"] * 3
+    with socket.socket() as sock:  # a port nothing listens on
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    results, _ = asyncio.run(run_closed_raw(f"http://127.0.0.1:{port}", bad, 1, 10.0, 2, 5.0))
+    assert [kind for _, kind, _ in results] == ["connection"] * 2
+
+
+def test_raw_client_runs_closed_loops_only():
+    with pytest.raises(SystemExit) as exc:
+        loadtest(["--client", "raw", "--mode", "open", "--duration", "1"])
+    assert exc.value.code == 2
