@@ -81,10 +81,13 @@ def all_logits(model: VADv2, split: DemoSplit, batch_size: int = 64) -> torch.Te
     return torch.cat(out)
 
 
+OBJECTIVE_TEXT = {"nll": "NLL of the best-matching entry", "top1_ece": "top-1 ECE (10 bins)"}
+
+
 def calibrate(args) -> int:
     """Fit the temperature on val, report top-1 ECE on test before and after, write the calibrated
     checkpoint (temperature folded in) and a reliability diagram."""
-    from vadv2.models.calibration import fit_temperature, fold_temperature, nll
+    from vadv2.models.calibration import fit_temperature, fold_temperature, nll, top1_ece
     from vadv2.models.checkpoint import save_checkpoint
 
     try:
@@ -100,17 +103,22 @@ def calibrate(args) -> int:
     vocab = model.vocabulary.numpy()
     val_logits = all_logits(model, val)
     val_target = torch.from_numpy(best_match(val.arrays["trajectory"], vocab))
-    temperature = fit_temperature(val_logits, val_target)
+    temperature = fit_temperature(val_logits, val_target, args.objective)
     test_logits = all_logits(model, test)
     correct = test_logits.argmax(-1).numpy() == best_match(test.arrays["trajectory"], vocab)
     before = calibration(test_logits.softmax(-1).max(-1).values.numpy(), correct)
     after = calibration((test_logits / temperature).softmax(-1).max(-1).values.numpy(), correct)
     report = {
         "temperature": temperature,
-        "fitted_on": f"{args.data} val ({len(val)} samples), NLL of the best-matching entry",
+        "objective": args.objective,
+        "fitted_on": f"{args.data} val ({len(val)} samples), {OBJECTIVE_TEXT[args.objective]}",
         "val_nll": {
             "before": nll(val_logits, val_target, 1.0),
             "after": nll(val_logits, val_target, temperature),
+        },
+        "val_top1_ece": {
+            "before": top1_ece(val_logits, val_target, 1.0),
+            "after": top1_ece(val_logits, val_target, temperature),
         },
         "test_samples": len(test),
         "test_top1_ece": {"before": before["ece"], "after": after["ece"]},
@@ -123,7 +131,9 @@ def calibrate(args) -> int:
         model,
         {
             **provenance,
-            "calibration": {k: report[k] for k in ("temperature", "fitted_on", "val_nll", "test_top1_ece")},
+            "calibration": {
+                k: report[k] for k in ("temperature", "objective", "fitted_on", "val_nll", "test_top1_ece")
+            },
         },
     )
     report_path = Path(args.report)
@@ -308,6 +318,13 @@ def main(argv: list[str] | None = None) -> int:
         "--report", default="runs/calibration.json", help="JSON report (default runs/calibration.json)"
     )
     cal.add_argument("--picture", help="reliability diagram PNG, before and after")
+    cal.add_argument(
+        "--objective",
+        default="nll",
+        choices=sorted(OBJECTIVE_TEXT),
+        help="what the temperature minimises on val: nll (of the best-matching entry, default) or "
+        "top1_ece (the switching signal's calibration error)",
+    )
     from vadv2.models.data.highway import SCENES
 
     cl = sub.add_parser(

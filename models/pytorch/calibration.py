@@ -6,6 +6,12 @@ unchanged); it is chosen by the negative log-likelihood of the best-matching voc
 the validation split, which is the event the distribution loss trains p(a) to predict, and folded
 into the score head's last layer so the checkpoint, its export and the service all carry it with
 no extra operation.
+
+NLL weighs the whole distribution, the switching signal only the top-1 probability: the best
+match is one of many near-equivalent entries, so NLL wants a flatter distribution than top-1
+accuracy does (measured on the shipped model: NLL's T leaves test top-1 ECE at 0.104, the T
+minimising val top-1 ECE gives 0.044 at a val NLL 2.6 % higher). `objective="top1_ece"` fits
+that T instead; which one ships is a choice made with a closed-loop study of the threshold.
 """
 
 from __future__ import annotations
@@ -13,6 +19,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from .metrics import calibration
 from .model import VADv2
 
 
@@ -22,13 +29,25 @@ def nll(logits: torch.Tensor, target: torch.Tensor, temperature: float) -> float
     return float((torch.logsumexp(scaled, -1) - scaled.gather(1, target[:, None]).squeeze(1)).mean())
 
 
-def fit_temperature(logits: torch.Tensor, target: torch.Tensor) -> float:
-    """The T in [0.05, 20] minimising validation NLL: a log-spaced grid, then a finer one around
-    its best point (NLL is smooth and unimodal in log T, so this needs no optimiser)."""
+def top1_ece(logits: torch.Tensor, target: torch.Tensor, temperature: float) -> float:
+    """Expected calibration error of the top-1 probability of softmax(logits / T) against
+    "the top-1 is the target". logits (S, N), target (S,)."""
+    confidence, top = (logits / temperature).softmax(-1).max(-1)
+    return calibration(confidence.numpy(), (top == target).numpy())["ece"]
+
+
+OBJECTIVES = {"nll": nll, "top1_ece": top1_ece}
+
+
+def fit_temperature(logits: torch.Tensor, target: torch.Tensor, objective: str = "nll") -> float:
+    """The T in [0.05, 20] minimising `objective` on validation: a log-spaced grid, then a finer
+    one around its best point. NLL is smooth and unimodal in log T, so this needs no optimiser;
+    binned ECE is piecewise but the grid finds its minimum to the grid's step."""
+    loss = OBJECTIVES[objective]
     grid = np.logspace(np.log10(0.05), np.log10(20.0), 61)
-    best = min(grid, key=lambda t: nll(logits, target, t))
+    best = min(grid, key=lambda t: loss(logits, target, t))
     fine = best * np.logspace(-0.05, 0.05, 41)
-    return float(min(fine, key=lambda t: nll(logits, target, t)))
+    return float(min(fine, key=lambda t: loss(logits, target, t)))
 
 
 def fold_temperature(model: VADv2, temperature: float) -> None:

@@ -6,7 +6,7 @@ import torch
 
 from tests.conftest import synthetic_batch
 from vadv2.evaluation.evaluate import main as evaluate
-from vadv2.models.calibration import fit_temperature, fold_temperature, nll
+from vadv2.models.calibration import fit_temperature, fold_temperature, nll, top1_ece
 from vadv2.models.checkpoint import load_checkpoint
 
 
@@ -48,6 +48,7 @@ def test_calibrate_cli_writes_a_calibrated_checkpoint_and_report(tiny_checkpoint
     assert rc == 0
     r = json.loads(report.read_text())
     t = r["temperature"]
+    assert r["objective"] == "nll" and "NLL" in r["fitted_on"]
     assert 0.05 <= t <= 20 and r["val_nll"]["after"] <= r["val_nll"]["before"] + 1e-9
     model, provenance = load_checkpoint(out)
     assert provenance["calibration"]["temperature"] == t
@@ -58,3 +59,17 @@ def test_calibrate_cli_writes_a_calibrated_checkpoint_and_report(tiny_checkpoint
         rtol=1e-6,
     )
     assert picture.stat().st_size > 1000
+
+
+def test_the_top1_ece_objective_fits_the_switching_signal():
+    # Top-1 right far more often than its probability says, and the true entry's probability
+    # spread over near-equivalent others when wrong: NLL and top-1 ECE want different T.
+    g = torch.Generator().manual_seed(1)
+    s, n = 4000, 64
+    logits = torch.randn(s, n, generator=g)
+    target = torch.randint(0, n, (s,), generator=g)
+    easy = torch.rand(s, generator=g) < 0.7
+    logits[easy, target[easy]] += 2.0  # right and under-confident on easy scenes
+    t_nll, t_ece = fit_temperature(logits, target), fit_temperature(logits, target, "top1_ece")
+    assert top1_ece(logits, target, t_ece) < 0.04 and top1_ece(logits, target, t_nll) > 0.06
+    assert nll(logits, target, t_nll) < nll(logits, target, t_ece)
