@@ -87,7 +87,7 @@ OBJECTIVE_TEXT = {"nll": "NLL of the best-matching entry", "top1_ece": "top-1 EC
 def calibrate(args) -> int:
     """Fit the temperature on val, report top-1 ECE on test before and after, write the calibrated
     checkpoint (temperature folded in) and a reliability diagram."""
-    from vadv2.models.calibration import fit_temperature, fold_temperature, nll, top1_ece
+    from vadv2.models.calibration import fit_temperature, fold_temperature, nll, top1_calibration, top1_ece
     from vadv2.models.checkpoint import save_checkpoint
 
     try:
@@ -105,9 +105,9 @@ def calibrate(args) -> int:
     val_target = torch.from_numpy(best_match(val.arrays["trajectory"], vocab))
     temperature = fit_temperature(val_logits, val_target, args.objective)
     test_logits = all_logits(model, test)
-    correct = test_logits.argmax(-1).numpy() == best_match(test.arrays["trajectory"], vocab)
-    before = calibration(test_logits.softmax(-1).max(-1).values.numpy(), correct)
-    after = calibration((test_logits / temperature).softmax(-1).max(-1).values.numpy(), correct)
+    test_target = torch.from_numpy(best_match(test.arrays["trajectory"], vocab))
+    before = top1_calibration(test_logits, test_target, 1.0)
+    after = top1_calibration(test_logits, test_target, temperature)
     report = {
         "temperature": temperature,
         "objective": args.objective,
@@ -122,7 +122,7 @@ def calibrate(args) -> int:
         },
         "test_samples": len(test),
         "test_top1_ece": {"before": before["ece"], "after": after["ece"]},
-        "test_top1_accuracy": float(correct.mean()),
+        "test_top1_accuracy": float((test_logits.argmax(-1) == test_target).float().mean()),
         "reliability": {"before": before["bins"], "after": after["bins"]},
     }
     fold_temperature(model, temperature)

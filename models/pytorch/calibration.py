@@ -29,11 +29,15 @@ def nll(logits: torch.Tensor, target: torch.Tensor, temperature: float) -> float
     return float((torch.logsumexp(scaled, -1) - scaled.gather(1, target[:, None]).squeeze(1)).mean())
 
 
-def top1_ece(logits: torch.Tensor, target: torch.Tensor, temperature: float) -> float:
-    """Expected calibration error of the top-1 probability of softmax(logits / T) against
-    "the top-1 is the target". logits (S, N), target (S,)."""
+def top1_calibration(logits: torch.Tensor, target: torch.Tensor, temperature: float) -> dict:
+    """Reliability table and ECE of the top-1 probability of softmax(logits / T) against "the
+    top-1 is the target". logits (S, N), target (S,)."""
     confidence, top = (logits / temperature).softmax(-1).max(-1)
-    return calibration(confidence.numpy(), (top == target).numpy())["ece"]
+    return calibration(confidence.numpy(), (top == target).numpy())
+
+
+def top1_ece(logits: torch.Tensor, target: torch.Tensor, temperature: float) -> float:
+    return top1_calibration(logits, target, temperature)["ece"]
 
 
 OBJECTIVES = {"nll": nll, "top1_ece": top1_ece}
