@@ -197,21 +197,21 @@ def test_chunked_upload_over_the_limit_is_refused_while_reading(server):
     assert httpx.get(server.url + "/readyz").status_code == 200
 
 
-def test_health_answers_while_large_bodies_decode(server, info):
-    """Four ~15 MB JSON bodies decoding at once: /healthz keeps answering within 100 ms (the
-    issue's bound; before, one such body stalled it for 1.2 s)."""
+def health_while_big_bodies_decode(srv, info) -> tuple[list[float], list[float]]:
+    """/healthz latencies, polled every 10 ms while four ~15 MB JSON bodies (422: M > 1024) are
+    posted at once, and the four posts' own durations."""
     d = info["scene_groups"][0]["d_model"]
     rows = (15 << 20) // (d * 8)
-    big = json.dumps(
-        scene(info, map={"tokens": np.full((rows, d), 0.1234).tolist()})
-    ).encode()  # 422: M > 1024
-    latencies, done = [], threading.Event()
+    big = json.dumps(scene(info, map={"tokens": np.full((rows, d), 0.1234).tolist()})).encode()
+    latencies, posts, done = [], [], threading.Event()
 
     def post_big():
-        httpx.post(server.url + "/plan", content=big, headers=JSON, timeout=120)
+        start = time.perf_counter()
+        httpx.post(srv.url + "/plan", content=big, headers=JSON, timeout=120)
+        posts.append(time.perf_counter() - start)
 
     threads = [threading.Thread(target=post_big) for _ in range(4)]
-    with httpx.Client(base_url=server.url, timeout=10) as client:
+    with httpx.Client(base_url=srv.url, timeout=60) as client:
         client.get("/healthz")
         for t in threads:
             t.start()
@@ -222,8 +222,36 @@ def test_health_answers_while_large_bodies_decode(server, info):
             assert client.get("/healthz").status_code == 200
             latencies.append(time.perf_counter() - start)
             time.sleep(0.01)
+    return latencies, posts
+
+
+def stalled_share(latencies: list[float], posts: list[float]) -> float:
+    """The share of the posts' window that health probes spent stalled, a stall being a wait of
+    over a tenth of this run's fastest post (one upload, one decode). A yardstick from the same
+    run, not a wall-clock bound, so a slow or busy machine moves both sides. Measured here (Xeon,
+    2 cores): 0.0 with the decode workers, 0.9 when the server process decodes every body; a
+    busy machine's one-off hiccup (0.5 s seen once in CI) stays well under a half."""
+    bar = min(posts) / 10
+    return sum(t for t in latencies if t > bar) / max(posts)
+
+
+def test_health_answers_while_large_bodies_decode(server, info):
+    """Four ~15 MB bodies decoding at once leave /healthz answering (before the decode pool, one
+    such body stalled it for 1.2 s)."""
+    latencies, posts = health_while_big_bodies_decode(server, info)
     assert len(latencies) >= 10
-    assert max(latencies) < 0.1, sorted(latencies)[-5:]
+    assert stalled_share(latencies, posts) < 0.5, (sorted(latencies)[-5:], posts)
+
+
+def test_the_health_probe_sees_a_loop_that_decodes_inline(tiny_model_dir):
+    """The check above can fail: with every body decoded in the server process it does."""
+    srv = LiveServer(tiny_model_dir, max_batch_size=1, inline_decode_bytes=64 << 20)
+    try:
+        info = httpx.get(srv.url + "/model").json()
+        latencies, posts = health_while_big_bodies_decode(srv, info)
+    finally:
+        srv.stop()
+    assert stalled_share(latencies, posts) > 0.5, (sorted(latencies)[-5:], posts)
 
 
 def test_client_disconnects_are_counted_apart_and_not_logged_as_errors(tiny_model_dir):
