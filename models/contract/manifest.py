@@ -103,11 +103,12 @@ FileKey = Literal[
 # >= 99.5 % of scenes (a swap inside a near-tie is allowed), |delta top-1 probability| p99 <= 0.01,
 # and at most 0.5 % of learned/fallback decisions flip at the switching threshold.
 # The switching threshold the service defaults to and the gate counts flips at. Chosen on
-# closed-loop validation seeds only, after calibration (models/default/closed-loop-val.md and
-# closed-loop-val-fine.md): on 56 val episodes per threshold the round-3 model collided once at
-# 0.1 (5.0 % fallback) and never at 0.11 to 0.2 (5.8 % at 0.11, 10.4 % at 0.15): fewest
-# collisions within a 20 % fallback budget, then the least fallback, gives 0.11.
-DEFAULT_CONFIDENCE_THRESHOLD = 0.11
+# closed-loop validation seeds only, after calibration (models/default/closed-loop-val.md): with
+# the temperature fitted for the top-1 probability, 56 val episodes per threshold had no collision
+# at 0.08, 0.1, 0.11 and 0.17 (1.7 % fallback at 0.08) and one or two at 0.12 and 0.14: fewest
+# collisions within a 20 % fallback budget, then the least fallback, gives 0.08. The collisions
+# between collision-free thresholds say that 56 episodes cannot place a threshold finely.
+DEFAULT_CONFIDENCE_THRESHOLD = 0.08
 NEAR_TIE = 0.95
 # The quantised planner variants, fastest first: `auto` serves the first that passed its gate.
 QUANTISED_VARIANTS = ("int8", "int8_rerank")

@@ -2,16 +2,18 @@
 
 The top-1 probability is the confidence that switches between the learned and the rule-based
 planner, so it must mean what it says. One scalar T divides every logit (the ranking is
-unchanged); it is chosen by the negative log-likelihood of the best-matching vocabulary entry on
-the validation split, which is the event the distribution loss trains p(a) to predict, and folded
-into the score head's last layer so the checkpoint, its export and the service all carry it with
-no extra operation.
+unchanged); it is chosen on the validation split, by default by the negative log-likelihood of
+the best-matching vocabulary entry (the event the distribution loss trains p(a) to predict), and
+folded into the score head's last layer so the checkpoint, its export and the service all carry
+it with no extra operation.
 
 NLL weighs the whole distribution, the switching signal only the top-1 probability: the best
 match is one of many near-equivalent entries, so NLL wants a flatter distribution than top-1
-accuracy does (measured on the shipped model: NLL's T leaves test top-1 ECE at 0.104, the T
-minimising val top-1 ECE gives 0.044 at a val NLL 2.6 % higher). `objective="top1_ece"` fits
-that T instead; which one ships is a choice made with a closed-loop study of the threshold.
+accuracy does (measured on the round-3 model: NLL's T = 0.905 left test top-1 ECE at 0.104).
+`objective="top1_ece"` fits the T that makes the top-1 probability mean what it says instead
+(T = 0.704 there: test top-1 ECE 0.036, at a val NLL 3.4 % above NLL's own fit); the shipped
+model carries that one, because the top-1 probability is what the service switches on. A new
+temperature moves every confidence, so the switching threshold is studied again on val after it.
 """
 
 from __future__ import annotations
