@@ -103,12 +103,13 @@ FileKey = Literal[
 # >= 99.5 % of scenes (a swap inside a near-tie is allowed), |delta top-1 probability| p99 <= 0.01,
 # and at most 0.5 % of learned/fallback decisions flip at the switching threshold.
 # The switching threshold the service defaults to and the gate counts flips at. Chosen on
-# closed-loop validation seeds only, after calibration (models/default/closed-loop-val.md): with
-# the temperature fitted for the top-1 probability, 56 val episodes per threshold had no collision
-# at 0.08, 0.1, 0.11 and 0.17 (1.7 % fallback at 0.08) and one or two at 0.12 and 0.14: fewest
-# collisions within a 20 % fallback budget, then the least fallback, gives 0.08. The collisions
-# between collision-free thresholds say that 56 episodes cannot place a threshold finely.
-DEFAULT_CONFIDENCE_THRESHOLD = 0.08
+# closed-loop validation seeds only, after calibration (models/default/closed-loop-val.md and
+# closed-loop-val-dense.md): on the 56 val episodes of the seven scene families 0.08, 0.11 and 0.17
+# never collided (1.7 / 3.5 / 7.5 % fallback), so they cannot separate thresholds; on 28 val
+# episodes of traffic denser than any in training (density 2.5) switching collided in 9 / 7 / 2 of
+# them. Pooled, fewest collisions within a 20 % fallback budget gives 0.17 (12.7 % fallback):
+# the confidence is worth most where the scene is unlike the training data.
+DEFAULT_CONFIDENCE_THRESHOLD = 0.17
 NEAR_TIE = 0.95
 # The quantised planner variants, fastest first: `auto` serves the first that passed its gate.
 QUANTISED_VARIANTS = ("int8", "int8_rerank")
