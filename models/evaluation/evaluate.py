@@ -122,7 +122,7 @@ def calibrate(args) -> int:
         },
         "test_samples": len(test),
         "test_top1_ece": {"before": before["ece"], "after": after["ece"]},
-        "test_top1_accuracy": float((test_logits.argmax(-1) == test_target).float().mean()),
+        "test_top1_accuracy": before["accuracy"],  # the top-1 is the same at any T
         "reliability": {"before": before["bins"], "after": after["bins"]},
     }
     fold_temperature(model, temperature)
