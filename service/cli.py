@@ -122,6 +122,9 @@ def main(argv: list[str] | None = None) -> int:
         log_config=None,
         timeout_keep_alive=settings.keep_alive_s,
         http=bounded_http(settings.header_timeout_s, settings.body_timeout_s),
+        # Nothing here reads the client address or scheme, so uvicorn's X-Forwarded-* rewriting
+        # would be one more layer on every request for no use.
+        proxy_headers=False,
     )
     return 0
 

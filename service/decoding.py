@@ -56,19 +56,47 @@ async def read_body(request: Request, limit: int) -> bytes:
     return bytes(body)
 
 
-async def unless_disconnected(request: Request, work: Awaitable[T]) -> T:
-    """Awaits `work`, or raises ClientDisconnect (cancelling it) if the client goes away first.
-    Call after the body is read: the server's next receive() then waits for the disconnect."""
-    task = asyncio.ensure_future(work)
-    gone = asyncio.ensure_future(request.receive())
-    try:
-        done, _ = await asyncio.wait({task, gone}, return_when=asyncio.FIRST_COMPLETED)
-    finally:
-        gone.cancel()
-    if task in done:
-        return task.result()
-    task.cancel()  # a queued plan's future: the batcher drops it without running it
-    raise ClientDisconnect()
+class ClientWatch:
+    """Watches for the client going away while a handler awaits a result, once the body has been
+    read (the server's next receive() then waits for the disconnect). Set it up before queueing the
+    work: work left on the event loop after a job is queued holds the GIL its worker thread needs
+    to start the graph."""
+
+    def __init__(self, request: Request):
+        self.gone = asyncio.ensure_future(request.receive())
+
+    async def result(self, work: Awaitable[T], timeout: float | None = None) -> T:
+        """`work`'s result. If the client goes away first, `work` is cancelled (a queued plan is
+        then dropped by the batcher without being run) and ClientDisconnect raised; after
+        `timeout` seconds, the same with TimeoutError."""
+        future = asyncio.ensure_future(work)
+        timed_out = False
+
+        def cancel(_=None) -> None:
+            future.cancel()
+
+        def expire() -> None:
+            nonlocal timed_out
+            timed_out = True
+            future.cancel()
+
+        self.gone.add_done_callback(cancel)
+        timer = None if timeout is None else asyncio.get_running_loop().call_later(timeout, expire)
+        try:
+            return await future
+        except asyncio.CancelledError:
+            if self.gone.done() and not self.gone.cancelled():
+                raise ClientDisconnect() from None
+            if timed_out:
+                raise TimeoutError(f"no result within {timeout:.1f} s") from None
+            raise  # this handler itself was cancelled (shutdown)
+        finally:
+            self.gone.remove_done_callback(cancel)
+            if timer is not None:
+                timer.cancel()
+
+    def close(self) -> None:
+        self.gone.cancel()
 
 
 def parse_json(body: bytes | memoryview):
@@ -160,9 +188,11 @@ class Decoder:
         for future in [self.pool.submit(os.getpid) for _ in range(self.settings.decode_workers)]:
             future.result(timeout=120)
 
-    async def run(self, fn: Callable[..., T], body: bytes, *args) -> T:
-        if len(body) <= self.settings.inline_decode_bytes:
-            return fn(body, *args, info=self.info, settings=self.settings)
+    def inline(self, body: bytes) -> bool:
+        """Whether `body` is small enough to decode in the server process."""
+        return len(body) <= self.settings.inline_decode_bytes
+
+    async def in_worker(self, fn: Callable[..., T], body: bytes, *args) -> T:
         if self.pending >= self.settings.max_decode_queue:
             raise ServiceError(
                 429, "overloaded", f"{self.pending} large bodies are already decoding", retry_after=1

@@ -6,6 +6,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -49,6 +50,11 @@ class ModelInfo:
     @property
     def dt(self) -> float:
         return self.manifest.config.dt
+
+    @cached_property
+    def steps(self) -> list[float]:
+        """Each waypoint's time from now, seconds."""
+        return [(i + 1) * self.dt for i in range(self.vocabulary.shape[1])]
 
 
 def load_manifest(model_dir: Path) -> ModelInfo:

@@ -22,14 +22,8 @@ from .protocol import (
     MAX_TOKENS_PER_GROUP,
     B64Tensor,
     Confidence,
-    Decision,
-    ModelRef,
     PlanOptions,
     PlanResponse,
-    RankedTrajectory,
-    RuleFilterReport,
-    Timings,
-    Waypoint,
 )
 from .settings import Settings
 from .tensors import from_image, from_json_value
@@ -279,8 +273,11 @@ def run_batch(engine: Engine, jobs: list[PlanJob]) -> list[dict[str, np.ndarray]
     scenes = [j.scene if j.scene is not None else encoded[id(j)] for j in jobs]
     feeds = {}
     for g, _ in info.groups:
-        feeds[f"{g}_tokens"] = _pad([s[g][0] for s in scenes], 0.0)
-        feeds[f"{g}_mask"] = _pad([s[g][1] for s in scenes], False)
+        if len(jobs) == 1:  # nothing to pad: (M, ...) -> (1, M, ...) views, no copy
+            feeds[f"{g}_tokens"], feeds[f"{g}_mask"] = scenes[0][g][0][None], scenes[0][g][1][None]
+        else:
+            feeds[f"{g}_tokens"] = _pad([s[g][0] for s in scenes], 0.0)
+            feeds[f"{g}_mask"] = _pad([s[g][1] for s in scenes], False)
     feeds["navi"] = np.stack([j.navi for j in jobs])
     feeds["ego_state"] = np.stack([j.ego_state for j in jobs])
     feeds["candidates"] = np.stack([j.candidates for j in jobs])
@@ -303,75 +300,85 @@ def run_batch(engine: Engine, jobs: list[PlanJob]) -> list[dict[str, np.ndarray]
 
 def confidence_of(probs: np.ndarray) -> Confidence:
     """probs: (N + K,) one distribution."""
+    return Confidence.model_validate(_confidence(probs))
+
+
+def _confidence(probs: np.ndarray) -> dict[str, float]:
     top2 = np.partition(probs, -2)[-2:] if len(probs) > 1 else np.array([0.0, probs[0]])
-    p = probs[probs > 0]
-    entropy = float(-(p * np.log(p)).sum())
-    return Confidence(
-        top1=float(top2[1]),
-        margin=float(top2[1] - top2[0]),
-        normalized_entropy=entropy / math.log(len(probs)) if len(probs) > 1 else 0.0,
-    )
+    # p log p -> 0 as p -> 0: a zero probability meets log(tiny) and adds 0. One pass, no mask:
+    # the first numpy calls after a planner run are the slow ones (cold caches), so fewer pay.
+    entropy = -float(probs @ np.log(np.maximum(probs, np.finfo(probs.dtype).tiny)))
+    return {
+        "top1": float(top2[1]),
+        "margin": float(top2[1] - top2[0]),
+        "normalized_entropy": entropy / math.log(len(probs)) if len(probs) > 1 else 0.0,
+    }
 
 
 def encode(job: PlanJob, row: dict[str, np.ndarray], info: ModelInfo, started: float) -> PlanResponse:
-    """One job's outputs -> its response. `started` is when its batch began (end of queueing)."""
+    """One job's outputs -> its response. `started` is when its batch began (end of queueing).
+    The response is built as plain data and validated into PlanResponse in one call: ~40 nested
+    model constructions cost 3x as much, and this runs on the event loop once per plan."""
     t0 = time.perf_counter()
     vocab_probs, cand_probs = row["probabilities"], row["candidate_probabilities"]
-    probs = np.concatenate([vocab_probs, cand_probs])  # (N + K,)
+    probs = np.concatenate([vocab_probs, cand_probs]) if len(cand_probs) else vocab_probs  # (N + K,)
     n = len(vocab_probs)
     ranked_probs, report = probs, None
     if job.rule_filter:
         everything = np.concatenate([info.vocabulary, job.candidates])  # (N + K, T, 2)
         conflict = perceived_conflicts(everything, row, reach=MAP_AHEAD)
         kept = int((~conflict).sum())
-        report = RuleFilterReport(dropped=int(conflict.sum()), kept=kept, all_conflicting=kept == 0)
+        report = {"dropped": int(conflict.sum()), "kept": kept, "all_conflicting": kept == 0}
         if kept:
             ranked_probs = np.where(conflict, -1.0, probs)  # conflicting entries rank below every real one
-    k = min(job.top_k, report.kept if report is not None and report.kept else len(probs))
+    k = min(job.top_k, report["kept"] if report is not None and report["kept"] else len(probs))
     top = np.argpartition(-ranked_probs, k - 1)[:k]
     top = top[np.argsort(-ranked_probs[top], kind="stable")]
-    steps = (np.arange(info.vocabulary.shape[1]) + 1) * info.dt
+    steps = info.steps
     ranked = []
-    for rank, idx in enumerate(top, 1):
+    for rank, idx in enumerate(top.tolist(), 1):
         is_vocab = idx < n
         traj = info.vocabulary[idx] if is_vocab else job.candidates[idx - n]
         ranked.append(
-            RankedTrajectory(
-                rank=rank,
-                source="vocabulary" if is_vocab else "candidate",
-                index=int(idx if is_vocab else idx - n),
-                probability=float(probs[idx]),
-                waypoints=[
-                    Waypoint(t=float(t), x=float(x), y=float(y))
-                    for t, (x, y) in zip(steps, traj, strict=True)
+            {
+                "rank": rank,
+                "source": "vocabulary" if is_vocab else "candidate",
+                "index": idx if is_vocab else idx - n,
+                "probability": float(probs[idx]),
+                "waypoints": [
+                    {"t": t, "x": x, "y": y} for t, (x, y) in zip(steps, traj.tolist(), strict=True)
                 ],
-            )
+            }
         )
     # Confidence is the model's, over the unfiltered distribution (the paper's switching signal).
-    conf = confidence_of(probs)
-    learned = conf.top1 >= job.threshold
-    reason = f"top-1 probability {conf.top1:.4f} {'>=' if learned else '<'} threshold {job.threshold:.4f}"
-    if report is not None and report.all_conflicting:
+    conf = _confidence(probs)
+    learned = conf["top1"] >= job.threshold
+    reason = f"top-1 probability {conf['top1']:.4f} {'>=' if learned else '<'} threshold {job.threshold:.4f}"
+    if report is not None and report["all_conflicting"]:
         learned, reason = False, "every trajectory conflicts with the predicted agents or lanes"
-    decision = Decision(use="learned" if learned else "fallback", threshold=job.threshold, reason=reason)
     encode_ms = (time.perf_counter() - t0) * 1000.0
     now = time.monotonic()
-    timings = Timings(
-        queue_ms=max((started - job.arrival) * 1000.0 - job.decode_ms, 0.0),
-        decode_ms=job.decode_ms,
-        encoder_ms=job.timings.get("encoder_ms", 0.0),
-        planner_ms=job.timings.get("planner_ms", 0.0),
-        encode_ms=encode_ms,
-        total_ms=(now - job.arrival) * 1000.0,
-        batch_size=int(job.timings.get("batch_size", 1)),
-    )
-    return PlanResponse(
-        request_id=job.request_id,
-        trajectories=ranked,
-        confidence=conf,
-        decision=decision,
-        model=ModelRef(name=info.name, version=info.version, checksum=info.checksum),
-        timings=timings,
-        distribution=[float(p) for p in vocab_probs] if job.return_distribution else None,
-        rule_filter=report,
+    return PlanResponse.model_validate(
+        {
+            "request_id": job.request_id,
+            "trajectories": ranked,
+            "confidence": conf,
+            "decision": {
+                "use": "learned" if learned else "fallback",
+                "threshold": job.threshold,
+                "reason": reason,
+            },
+            "model": {"name": info.name, "version": info.version, "checksum": info.checksum},
+            "timings": {
+                "queue_ms": max((started - job.arrival) * 1000.0 - job.decode_ms, 0.0),
+                "decode_ms": job.decode_ms,
+                "encoder_ms": job.timings.get("encoder_ms", 0.0),
+                "planner_ms": job.timings.get("planner_ms", 0.0),
+                "encode_ms": encode_ms,
+                "total_ms": (now - job.arrival) * 1000.0,
+                "batch_size": int(job.timings.get("batch_size", 1)),
+            },
+            "distribution": vocab_probs.tolist() if job.return_distribution else None,
+            "rule_filter": report,
+        }
     )

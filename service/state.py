@@ -14,7 +14,7 @@ from fastapi import Depends, Request
 from vadv2.contract.features import InputError
 
 from .batcher import Batcher, DeadlineExceeded, Overloaded, Pending
-from .decoding import Decoder, read_body, unless_disconnected
+from .decoding import ClientWatch, Decoder, read_body
 from .engine import Engine
 from .errors import ServiceError
 from .metrics import Metrics
@@ -69,7 +69,13 @@ class State:
             raise ServiceError(503, "not_ready", "model is loading or shutting down", retry_after=1)
         body = await read_body(request, self.settings.max_body_bytes)
         try:
-            return await unless_disconnected(request, self.decoder.run(decoder, body, *args))
+            if self.decoder.inline(body):  # synchronous: nothing to race a disconnect against
+                return decoder(body, *args, info=self.decoder.info, settings=self.settings)
+            watch = ClientWatch(request)
+            try:
+                return await watch.result(self.decoder.in_worker(decoder, body, *args))
+            finally:
+                watch.close()
         except InputError as exc:
             raise ServiceError.from_input(exc) from None
 
@@ -91,6 +97,7 @@ class State:
                 f"estimated queue wait {wait * 1000:.0f} ms would miss the deadline",
                 retry_after=wait,
             )
+        watch = ClientWatch(request)
         futures = []
         for job in jobs:
             try:
@@ -98,17 +105,18 @@ class State:
             except Overloaded as exc:
                 for f in futures:  # the rows already queued are dropped by the batcher, not run
                     f.cancel()
+                watch.close()
                 self.metrics.rejections.labels("queue_full").inc()
                 raise ServiceError(429, "overloaded", str(exc), retry_after=wait) from None
-        self.metrics.queue_depth.set(self.batcher.depth())
         try:
-            results = await unless_disconnected(
-                request,
-                asyncio.wait_for(asyncio.gather(*futures), timeout=max(deadline - time.monotonic(), 0) + 5.0),
-            )
-        except (DeadlineExceeded, asyncio.TimeoutError) as exc:
+            waiter = futures[0] if len(futures) == 1 else asyncio.gather(*futures)
+            results = await watch.result(waiter, timeout=max(deadline - time.monotonic(), 0) + 5.0)
+            if len(futures) == 1:
+                results = [results]
+        except (DeadlineExceeded, TimeoutError) as exc:
             raise ServiceError(504, "deadline_exceeded", str(exc) or "deadline exceeded") from None
         finally:
+            watch.close()
             self.metrics.queue_depth.set(self.batcher.depth())
         if time.monotonic() > deadline:
             self.metrics.rejections.labels("deadline").inc()
@@ -134,4 +142,9 @@ def get_state(request: Request) -> State:
     return request.app.state.vadv2
 
 
-StateDep = Annotated[State, Depends(get_state)]
+async def _state(request: Request) -> State:
+    # async: FastAPI runs a plain-function dependency in its thread pool, a hop per request.
+    return get_state(request)
+
+
+StateDep = Annotated[State, Depends(_state)]
