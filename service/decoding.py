@@ -109,8 +109,11 @@ def parse_json(body: bytes | memoryview):
 
 
 def validation_error(exc: ValidationError) -> InputError:
-    """pydantic's first error -> InputError naming the field (without the /plan form's tag)."""
+    """pydantic's first error -> InputError naming the field (without the /plan form's tag); a
+    body that does not parse (pydantic's JSON parser, for validate_json) is a 400."""
     first = exc.errors()[0]
+    if first["type"] == "json_invalid":
+        return InputError(None, f"body is not valid JSON ({first['msg']})", 400, "bad_request")
     loc = [str(p) for p in first["loc"]]
     if loc and loc[0] in PLAN_FORMS:
         loc = loc[1:]
@@ -129,9 +132,10 @@ def decode_plan_body(
 ) -> PlanJob:
     """A /plan body (JSON or safetensors) -> a PlanJob, or InputError."""
     if ctype == "application/json":
-        payload = parse_json(body)
         try:
-            req = _PLAN_BODY.validate_python(payload)
+            # Parsed and validated in one pass by pydantic's own parser: half the time of
+            # json.loads then validate_python, and it bounds nesting (200 levels) itself.
+            req = _PLAN_BODY.validate_json(body)
         except ValidationError as exc:
             raise validation_error(exc) from None
         return decode(req, {}, info, settings, arrival)

@@ -71,10 +71,13 @@ def parse_array(
     else:
         if arr.dtype.kind != "f":
             raise InputError(name, f"expected floating-point values, got {arr.dtype}")
-        arr = arr.astype(np.float32)
-        if not np.isfinite(arr).all():
+        arr = arr.astype(np.float32, copy=False)
+        # One pass over the extremes checks both: NaN propagates through max and min, Inf is the
+        # largest magnitude (every numpy call on this path pays for caches a planner run left cold).
+        extreme = max(float(arr.max(initial=0)), -float(arr.min(initial=0)))
+        if not math.isfinite(extreme):
             raise InputError(name, "contains NaN or Inf")
-        if max_abs is not None and np.abs(arr).max(initial=0) > max_abs:
+        if max_abs is not None and extreme > max_abs:
             raise InputError(name, f"values beyond +-{max_abs:g}")
     return arr
 
