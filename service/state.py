@@ -5,10 +5,10 @@ scored rows."""
 from __future__ import annotations
 
 import asyncio
+import math
 import time
 from typing import Annotated
 
-import numpy as np
 from fastapi import Depends, Request
 
 from vadv2.contract.features import InputError
@@ -122,9 +122,9 @@ class State:
             self.metrics.rejections.labels("deadline").inc()
             raise ServiceError(504, "deadline_exceeded", "the plan was computed after the request's deadline")
         for row, _ in results:
-            if (
-                not np.isfinite(row["probabilities"]).all()
-                or not np.isfinite(row["candidate_probabilities"]).all()
+            # A sum of probabilities is finite exactly when every one is (they lie in [0, 1]).
+            if not math.isfinite(
+                float(row["probabilities"].sum()) + float(row["candidate_probabilities"].sum())
             ):
                 raise ServiceError(
                     422, "validation_error", "the inputs drove the planner to non-finite scores", field
