@@ -85,11 +85,13 @@ class ClientWatch:
         try:
             return await future
         except asyncio.CancelledError:
+            if asyncio.current_task().cancelling():
+                raise  # this handler itself was cancelled (shutdown), whatever else happened
             if self.gone.done() and not self.gone.cancelled():
                 raise ClientDisconnect() from None
             if timed_out:
                 raise TimeoutError(f"no result within {timeout:.1f} s") from None
-            raise  # this handler itself was cancelled (shutdown)
+            raise
         finally:
             self.gone.remove_done_callback(cancel)
             if timer is not None:
@@ -135,7 +137,8 @@ def decode_plan_body(
         try:
             # Parsed and validated in one pass by pydantic's own parser: half the time of
             # json.loads then validate_python, and it bounds nesting (200 levels) itself.
-            req = _PLAN_BODY.validate_json(body)
+            # JSON is UTF-8 on the wire (RFC 8259), which may start with a byte-order mark.
+            req = _PLAN_BODY.validate_json(body[3:] if body.startswith(b"\xef\xbb\xbf") else body)
         except ValidationError as exc:
             raise validation_error(exc) from None
         return decode(req, {}, info, settings, arrival)

@@ -310,7 +310,9 @@ def _confidence(probs: np.ndarray) -> dict[str, float]:
     top2 = np.partition(probs, -2)[-2:] if len(probs) > 1 else np.array([0.0, probs[0]])
     # p log p -> 0 as p -> 0: a zero probability meets log(tiny) and adds 0. One pass, no mask:
     # the first numpy calls after a planner run are the slow ones (cold caches), so fewer pay.
-    entropy = -float(probs @ np.log(np.maximum(probs, np.finfo(probs.dtype).tiny)))
+    # The log in float64, so the sum accumulates in float64 (float32 put a uniform distribution's
+    # normalised entropy above 1 at N = 16384).
+    entropy = -float(probs @ np.log(np.maximum(probs, np.finfo(probs.dtype).tiny), dtype=np.float64))
     return {
         "top1": float(top2[1]),
         "margin": float(top2[1] - top2[0]),

@@ -67,7 +67,10 @@ class PlanOptions(Request):
         description="override the server's fallback threshold (must lie in the server's allowed range)",
     )
     deadline_ms: float | None = Field(
-        None, gt=0, description="give up (504) if not answered within this many ms of arrival"
+        None,
+        gt=0,
+        allow_inf_nan=False,  # an infinite deadline would hold a queue slot forever
+        description="give up (504) if not answered within this many ms of arrival",
     )
     request_id: str | None = Field(
         None, max_length=128, description="echoed in the response and logs; generated when absent"

@@ -117,6 +117,8 @@ class State:
             raise ServiceError(504, "deadline_exceeded", str(exc) or "deadline exceeded") from None
         finally:
             watch.close()
+            for f in futures:  # when one row failed, the others are not run for nothing
+                f.cancel()
             self.metrics.queue_depth.set(self.batcher.depth())
         if time.monotonic() > deadline:
             self.metrics.rejections.labels("deadline").inc()

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import base64
 import io
+import json
 import math
 
 import numpy as np
@@ -143,6 +144,20 @@ def test_decode_safetensors_body(info, settings):
     np.testing.assert_array_equal(job.navi, np.eye(6, dtype=np.float32)[2])
     np.testing.assert_array_equal(job.ego_state, [1, 2, 3, 4, 5])
     assert job.top_k == 2 and job.num_candidates == 1
+
+
+def test_decode_json_body_with_a_byte_order_mark_and_no_infinite_deadline(info, settings):
+    # JSON bodies go through pydantic's parser: a UTF-8 BOM is allowed (RFC 8259), a deadline of
+    # 1e400 ms (infinite: it would hold a queue slot forever) is refused naming the field.
+    body = {"scene": grouped(), "navi": 0, "ego_state": EGO}
+    job = decode_plan_body(
+        b"\xef\xbb\xbf" + json.dumps(body).encode(), "application/json", 3.0, info=info, settings=settings
+    )
+    np.testing.assert_allclose(job.scene["map"][0], tokens(4, 0))
+    with pytest.raises(InputError) as e:
+        decode_plan_body(json.dumps(body).replace('"navi"', '"deadline_ms": 1e400, "navi"', 1).encode(),
+                         "application/json", 3.0, info=info, settings=settings)  # fmt: skip
+    assert e.value.field == "deadline_ms", e.value
 
 
 def grouped(**groups) -> dict:
@@ -346,6 +361,12 @@ def test_confidence_of_uniform_one_hot_and_single():
     assert (one_hot.top1, one_hot.margin, one_hot.normalized_entropy) == (1.0, 1.0, 0.0)  # 0 log 0 = 0
     single = confidence_of(np.array([1.0], np.float32))  # no runner-up: margin is top-1
     assert (single.top1, single.margin, single.normalized_entropy) == (1.0, 1.0, 0.0)
+
+
+def test_confidence_of_a_large_uniform_distribution_is_at_most_1():
+    for n in (4096, 16384, 65536):
+        entropy = confidence_of(np.full(n, 1.0 / n, np.float32)).normalized_entropy
+        assert entropy == pytest.approx(1.0, abs=1e-6) and entropy <= 1.0 + 1e-7, (n, entropy)
 
 
 def test_confidence_of_two_way_tie_has_no_margin():
