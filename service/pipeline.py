@@ -249,6 +249,8 @@ def decode(
 
 def _pad(arrays: list[np.ndarray], fill: Any = 0) -> np.ndarray:
     """Stack (M_i, ...) arrays into (B, max M, ...), padding with `fill`."""
+    if len(arrays) == 1:  # nothing to pad: a (1, M, ...) view, no copy
+        return arrays[0][None]
     m = max(len(a) for a in arrays)
     out = np.full((len(arrays), m, *arrays[0].shape[1:]), fill, dtype=arrays[0].dtype)
     for i, a in enumerate(arrays):
@@ -276,11 +278,8 @@ def run_batch(engine: Engine, jobs: list[PlanJob]) -> list[dict[str, np.ndarray]
     scenes = [j.scene if j.scene is not None else encoded[id(j)] for j in jobs]
     feeds = {}
     for g, _ in info.groups:
-        if len(jobs) == 1:  # nothing to pad: (M, ...) -> (1, M, ...) views, no copy
-            feeds[f"{g}_tokens"], feeds[f"{g}_mask"] = scenes[0][g][0][None], scenes[0][g][1][None]
-        else:
-            feeds[f"{g}_tokens"] = _pad([s[g][0] for s in scenes], 0.0)
-            feeds[f"{g}_mask"] = _pad([s[g][1] for s in scenes], False)
+        feeds[f"{g}_tokens"] = _pad([s[g][0] for s in scenes], 0.0)
+        feeds[f"{g}_mask"] = _pad([s[g][1] for s in scenes], False)
     feeds["navi"] = np.stack([j.navi for j in jobs])
     feeds["ego_state"] = np.stack([j.ego_state for j in jobs])
     feeds["candidates"] = np.stack([j.candidates for j in jobs])
@@ -303,21 +302,17 @@ def run_batch(engine: Engine, jobs: list[PlanJob]) -> list[dict[str, np.ndarray]
 
 def confidence_of(probs: np.ndarray) -> Confidence:
     """probs: (N + K,) one distribution."""
-    return Confidence.model_validate(_confidence(probs))
-
-
-def _confidence(probs: np.ndarray) -> dict[str, float]:
     top2 = np.partition(probs, -2)[-2:] if len(probs) > 1 else np.array([0.0, probs[0]])
     # p log p -> 0 as p -> 0: a zero probability meets log(tiny) and adds 0. One pass, no mask:
     # the first numpy calls after a planner run are the slow ones (cold caches), so fewer pay.
     # The log in float64, so the sum accumulates in float64 (float32 put a uniform distribution's
     # normalised entropy above 1 at N = 16384).
     entropy = -float(probs @ np.log(np.maximum(probs, np.finfo(probs.dtype).tiny), dtype=np.float64))
-    return {
-        "top1": float(top2[1]),
-        "margin": float(top2[1] - top2[0]),
-        "normalized_entropy": entropy / math.log(len(probs)) if len(probs) > 1 else 0.0,
-    }
+    return Confidence(
+        top1=float(top2[1]),
+        margin=float(top2[1] - top2[0]),
+        normalized_entropy=entropy / math.log(len(probs)) if len(probs) > 1 else 0.0,
+    )
 
 
 def encode(job: PlanJob, row: dict[str, np.ndarray], info: ModelInfo, started: float) -> PlanResponse:
@@ -356,9 +351,9 @@ def encode(job: PlanJob, row: dict[str, np.ndarray], info: ModelInfo, started: f
             }
         )
     # Confidence is the model's, over the unfiltered distribution (the paper's switching signal).
-    conf = _confidence(probs)
-    learned = conf["top1"] >= job.threshold
-    reason = f"top-1 probability {conf['top1']:.4f} {'>=' if learned else '<'} threshold {job.threshold:.4f}"
+    conf = confidence_of(probs)
+    learned = conf.top1 >= job.threshold
+    reason = f"top-1 probability {conf.top1:.4f} {'>=' if learned else '<'} threshold {job.threshold:.4f}"
     if report is not None and report["all_conflicting"]:
         learned, reason = False, "every trajectory conflicts with the predicted agents or lanes"
     encode_ms = (time.perf_counter() - t0) * 1000.0

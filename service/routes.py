@@ -14,7 +14,7 @@ from .decoding import SAFETENSORS, decode_plan_body
 from .errors import ServiceError, error_response
 from .pipeline import encode
 from .protocol import GroupSpec, Health, ModelSummary, PlanResponse
-from .state import StateDep, get_state
+from .state import StateDep
 
 log = logging.getLogger("vadv2.service")
 router = APIRouter()
@@ -38,10 +38,9 @@ router = APIRouter()
         }
     },
 )
-async def plan(request: Request) -> Response:
+async def plan(request: Request, st: StateDep) -> Response:
     """Plan from an encoded scene or from sensor images."""
     arrival = time.monotonic()
-    st = get_state(request)  # not a dependency: FastAPI's dependency solving is per request, on the hot path
     ctype = request.headers.get("content-type", "application/json").split(";")[0].strip()
     job = await st.decode(request, decode_plan_body, ctype, arrival)
     [(row, started)] = await st.run(request, [job], "scene")

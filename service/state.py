@@ -99,25 +99,22 @@ class State:
             )
         watch = ClientWatch(request)
         futures = []
-        for job in jobs:
-            try:
-                futures.append(self.batcher.submit(job))
-            except Overloaded as exc:
-                for f in futures:  # the rows already queued are dropped by the batcher, not run
-                    f.cancel()
-                watch.close()
-                self.metrics.rejections.labels("queue_full").inc()
-                raise ServiceError(429, "overloaded", str(exc), retry_after=wait) from None
         try:
-            waiter = futures[0] if len(futures) == 1 else asyncio.gather(*futures)
-            results = await watch.result(waiter, timeout=max(deadline - time.monotonic(), 0) + 5.0)
-            if len(futures) == 1:
-                results = [results]
+            for job in jobs:
+                futures.append(self.batcher.submit(job))
+            results = await watch.result(
+                asyncio.gather(*futures), timeout=max(deadline - time.monotonic(), 0) + 5.0
+            )
+        except Overloaded as exc:
+            self.metrics.rejections.labels("queue_full").inc()
+            raise ServiceError(429, "overloaded", str(exc), retry_after=wait) from None
         except (DeadlineExceeded, TimeoutError) as exc:
             raise ServiceError(504, "deadline_exceeded", str(exc) or "deadline exceeded") from None
         finally:
             watch.close()
-            for f in futures:  # when one row failed, the others are not run for nothing
+            # Rows left unanswered (the queue refused a later one, or a neighbour failed) are
+            # dropped by the batcher, not run for nothing.
+            for f in futures:
                 f.cancel()
             self.metrics.queue_depth.set(self.batcher.depth())
         if time.monotonic() > deadline:
