@@ -1,5 +1,5 @@
-"""The run's vocabulary (FTS from the training demonstrations, with k-means beside it for the
-paper's sampling table) and its training labels (best-matching entry and conflict bits per
+"""The run's vocabulary (k-medoids from the training trajectories by default, with FTS and k-means
+beside it for the paper's sampling table) and its training labels (best-matching entry and conflict bits per
 sample), each cached in the run folder."""
 
 from __future__ import annotations
@@ -16,14 +16,21 @@ import torch.distributed as dist
 from vadv2.contract.config import VADv2Config
 
 from .data.dataset import DemoSplit, compute_labels
-from .vocabulary import build_vocabulary, discretization_error, load_vocabulary, save_vocabulary
+from .vocabulary import (
+    VOCAB_METHODS,
+    build_vocabulary,
+    discretization_error,
+    load_vocabulary,
+    save_vocabulary,
+)
 
 log = logging.getLogger("vadv2.train")
 
 
 def prepare_vocabulary(args, config: VADv2Config, train: DemoSplit, out: Path) -> np.ndarray:
-    """FTS vocabulary from the training demonstrations, with k-means' discretisation error
-    beside it (the paper's sampling table). Cached in the run folder."""
+    """The run's vocabulary: --vocabulary's file, or drawn from the training trajectories by
+    --vocab-method, with every method's discretisation error beside it (the paper's sampling
+    table). Cached in the run folder, where --init also leaves its checkpoint's vocabulary."""
     path = out / "vocabulary.npy"
     if args.vocabulary:
         vocab, _ = load_vocabulary(args.vocabulary)
@@ -33,26 +40,27 @@ def prepare_vocabulary(args, config: VADv2Config, train: DemoSplit, out: Path) -
     if path.exists():
         return load_vocabulary(path)[0]
     actions = train.arrays["trajectory"]
-    start = time.perf_counter()
-    vocab = build_vocabulary(actions, config.vocab_size, "fts", seed=args.seed)
-    fts_seconds = time.perf_counter() - start
-    kmeans = build_vocabulary(actions, config.vocab_size, "kmeans", seed=args.seed)
-    report = {
-        "fts": discretization_error(actions, vocab),
-        "kmeans": discretization_error(actions, kmeans),
-        "fts_seconds": fts_seconds,
-    }
+    drawn, report = {}, {}
+    for method in VOCAB_METHODS:
+        start = time.perf_counter()
+        drawn[method] = build_vocabulary(actions, config.vocab_size, method, seed=args.seed)
+        report[method] = {
+            **discretization_error(actions, drawn[method]),
+            "seconds": time.perf_counter() - start,
+        }
+    method = args.vocab_method or VOCAB_METHODS[0]
     save_vocabulary(
-        path, vocab, config.dt, {"method": "fts", "seed": args.seed, "source": args.data, "report": report}
+        path,
+        drawn[method],
+        config.dt,
+        {"method": method, "seed": args.seed, "source": args.data, "report": report},
     )
     log.info(
-        "vocabulary: FTS avg/max L2 %.3f/%.3f m, k-means %.3f/%.3f m",
-        report["fts"]["avg_l2"],
-        report["fts"]["max_l2"],
-        report["kmeans"]["avg_l2"],
-        report["kmeans"]["max_l2"],
+        "vocabulary (%s): avg / max L2 %s",
+        method,
+        ", ".join(f"{m} {r['avg_l2']:.3f} / {r['max_l2']:.3f} m" for m, r in report.items()),
     )
-    return vocab
+    return drawn[method]
 
 
 def prepare_labels(split: DemoSplit, vocab: np.ndarray, path: Path, workers: int) -> dict[str, np.ndarray]:

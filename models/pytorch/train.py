@@ -35,7 +35,7 @@ from .labels import build_labels
 from .losses import sample_vocab_subset, vadv2_loss
 from .metrics import collision_at, l2_at
 from .model import VADv2
-from .vocabulary import save_vocabulary
+from .vocabulary import VOCAB_METHODS, save_vocabulary
 
 log = logging.getLogger("vadv2.train")
 
@@ -60,6 +60,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument(
         "--vocabulary",
         help="reuse this vocabulary .npy (e.g. the probabilistic run's) instead of building one",
+    )
+    p.add_argument(
+        "--vocab-method",
+        choices=VOCAB_METHODS,
+        help="draw the vocabulary from the training trajectories this way (default kmedoids; with --init: "
+        "replace the checkpoint's vocabulary by a new one drawn from this run's data)",
     )
     p.add_argument("--tiny", action="store_true", help="the tiny test configuration (CI)")
     p.add_argument("--vocab-size", type=int, help="override N")
@@ -101,7 +107,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument(
         "--init",
         help="start from this checkpoint's config, vocabulary, weights and ego normalisation with a fresh optimizer "
-        "and schedule (a DAgger round fine-tunes the previous round's model on the aggregated data)",
+        "and schedule (a DAgger round fine-tunes the previous round's model on the aggregated data); "
+        "--vocabulary or --vocab-method give it a new vocabulary of the same size",
     )
     return p.parse_args(argv)
 
@@ -177,18 +184,21 @@ def build_config(args, out: Path) -> tuple[VADv2Config, VADv2 | None]:
     then the run's); returns it with the --init model, if any."""
     init = load_checkpoint(args.init)[0] if args.init else None
     if init is not None:
-        clashing = [f for f in ("tiny", "vocab_size", "vocabulary", "token_encoding") if getattr(args, f)]
+        clashing = [f for f in ("tiny", "vocab_size", "token_encoding") if getattr(args, f)]
         if clashing or args.planner != init.config.planner:
             drop = ", ".join("--" + f.replace("_", "-") for f in clashing) or "--planner"
             raise UsageError(
-                f"--init {args.init} fixes the config, vocabulary and planner ({init.config.planner}); drop {drop}"
+                f"--init {args.init} fixes the config and planner ({init.config.planner}); drop {drop}"
             )
-        save_vocabulary(
-            out / "vocabulary.npy",
-            init.vocabulary.numpy(),
-            init.config.dt,
-            {"method": "reused", "source": str(args.init)},
-        )
+        if args.vocabulary and args.vocab_method:
+            raise UsageError("give --vocabulary or --vocab-method, not both")
+        if not (args.vocabulary or args.vocab_method):
+            save_vocabulary(
+                out / "vocabulary.npy",
+                init.vocabulary.numpy(),
+                init.config.dt,
+                {"method": "reused", "source": str(args.init)},
+            )
     config = init.config if init is not None else tiny_config() if args.tiny else VADv2Config()
     overrides = {
         "vocab_size": args.vocab_size,
@@ -284,6 +294,12 @@ def main(argv: list[str] | None = None) -> int:
     model = VADv2(config, torch.from_numpy(vocab))
     if init is not None:
         model.load_state_dict(init.state_dict())
+        # A new vocabulary replaces the entries only. The planning-token standardisation stays the
+        # checkpoint's: the token MLP was trained under it, and it is a fixed per-channel transform,
+        # not a property of the entries (the model scores candidates through it too). Measured:
+        # the round-3 model scored a k-medoids vocabulary zero-shot at val L2 3 s 0.329 m (0.431 m
+        # on its own FTS one).
+        model.vocabulary.copy_(torch.from_numpy(vocab))
     else:
         model.set_ego_normalization(torch.from_numpy(train.arrays["ego_state"]))
     model = model.to(device).train()

@@ -19,7 +19,8 @@ def test_training_learns_and_records_provenance(tiny_run):
     vocab, meta = load_vocabulary(tiny_run / "vocabulary.npy")
     assert torch.equal(model.vocabulary, torch.from_numpy(vocab))
     report = meta["report"]
-    assert report["fts"]["avg_l2"] >= 0 and "kmeans" in report
+    assert meta["method"] == "kmedoids" and {"fts", "kmeans", "kmedoids"} <= set(report)
+    assert report["kmedoids"]["avg_l2"] >= 0
 
 
 def test_resume_continues_from_last_epoch(tiny_data, tiny_run, tmp_path):
@@ -75,6 +76,23 @@ def test_init_fine_tunes_from_a_checkpoint(tiny_data, tiny_run, tmp_path):
     moved = [k for k, v in tuned.state_dict().items() if not torch.equal(v, start.state_dict()[k])]
     assert moved and provenance["history"][0]["step"] == 2
     assert train([*args, "--tiny"]) == 2  # --init fixes the config: a clashing flag is refused
+
+
+def test_init_with_a_new_vocabulary_keeps_the_weights_and_the_token_transform(tiny_data, tiny_run, tmp_path):
+    from vadv2.models.train import main as train
+
+    start, _ = load_checkpoint(tiny_run / "last.pt")
+    args = ["--data", str(tiny_data), "--out", str(tmp_path), "--init", str(tiny_run / "last.pt")]
+    args += ["--epochs", "1", "--max-steps", "1", "--batch-size", "16", "--val-samples", "16", "--lr", "0"]
+    assert train([*args, "--vocab-method", "fts"]) == 0
+    tuned, _ = load_checkpoint(tmp_path / "last.pt")
+    vocab, meta = load_vocabulary(tmp_path / "vocabulary.npy")
+    assert meta["method"] == "fts" and torch.equal(tuned.vocabulary, torch.from_numpy(vocab))
+    assert not torch.equal(tuned.vocabulary, start.vocabulary)
+    # lr 0: every weight and the planning-token standardisation are the checkpoint's, only the entries changed.
+    changed = {k for k, v in tuned.state_dict().items() if not torch.equal(v, start.state_dict()[k])}
+    assert changed == {"planner.vocabulary"}
+    assert train([*args, "--vocab-method", "fts", "--vocabulary", str(tmp_path / "vocabulary.npy")]) == 2
 
 
 def test_torchrun_ddp_two_processes(tiny_data, tmp_path):

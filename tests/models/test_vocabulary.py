@@ -61,6 +61,23 @@ def test_kmeans_has_lower_error_than_random_centres():
     assert discretization_error(actions, km)["avg_l2"] < discretization_error(actions, rand)["avg_l2"]
 
 
+def test_kmedoids_draws_demonstrations_where_they_are_dense():
+    # A dense cluster of ordinary drives and a sparse spread of rare manoeuvres: FTS spends its
+    # entries on the rare ones; k-medoids places them by density and still picks driven trajectories.
+    rng = np.random.default_rng(0)
+    common = rng.normal(size=(1900, 6, 2)).astype(np.float32) * 0.5 + np.linspace(5, 30, 6)[:, None]
+    rare = rng.normal(size=(100, 6, 2)).astype(np.float32) * 20
+    actions = np.concatenate([common, rare]).astype(np.float32)
+    medoids = build_vocabulary(actions, 32, "kmedoids")
+    flat = actions.reshape(len(actions), -1)
+    assert all((flat == entry.reshape(-1)).all(axis=1).any() for entry in medoids)
+    error = {
+        m: discretization_error(actions, build_vocabulary(actions, 32, m))["avg_l2"]
+        for m in ("fts", "kmeans")
+    }
+    assert error["kmeans"] <= discretization_error(actions, medoids)["avg_l2"] < error["fts"]
+
+
 def test_vocabulary_file_round_trip(tmp_path):
     vocab = demos(16)
     path = save_vocabulary(tmp_path / "vocab", vocab, dt=0.5, metadata={"method": "fts"})
