@@ -182,6 +182,8 @@ class UsageError(ValueError):
 def build_config(args, out: Path) -> tuple[VADv2Config, VADv2 | None]:
     """The config from --tiny / the overrides, or from --init's checkpoint (whose vocabulary is
     then the run's); returns it with the --init model, if any."""
+    if args.vocabulary and args.vocab_method:
+        raise UsageError("give --vocabulary or --vocab-method, not both")
     init = load_checkpoint(args.init)[0] if args.init else None
     if init is not None:
         clashing = [f for f in ("tiny", "vocab_size", "token_encoding") if getattr(args, f)]
@@ -190,8 +192,6 @@ def build_config(args, out: Path) -> tuple[VADv2Config, VADv2 | None]:
             raise UsageError(
                 f"--init {args.init} fixes the config and planner ({init.config.planner}); drop {drop}"
             )
-        if args.vocabulary and args.vocab_method:
-            raise UsageError("give --vocabulary or --vocab-method, not both")
         if not (args.vocabulary or args.vocab_method):
             save_vocabulary(
                 out / "vocabulary.npy",
@@ -205,7 +205,15 @@ def build_config(args, out: Path) -> tuple[VADv2Config, VADv2 | None]:
         "train_vocab_subset": args.train_vocab_subset,
         "token_encoding": args.token_encoding,
     }
-    return config.replace(planner=args.planner, **{k: v for k, v in overrides.items() if v is not None}), init
+    config = config.replace(planner=args.planner, **{k: v for k, v in overrides.items() if v is not None})
+    if args.vocabulary:
+        shape = np.load(args.vocabulary, mmap_mode="r").shape
+        if shape != (config.vocab_size, config.num_waypoints, 2):
+            raise UsageError(
+                f"--vocabulary {args.vocabulary} has shape {shape}; the config needs "
+                f"({config.vocab_size}, {config.num_waypoints}, 2)"
+            )
+    return config, init
 
 
 def train_step(args, config, ddp, model, optimizer, batch, generator, step: int, total_steps: int, device):

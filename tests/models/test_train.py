@@ -3,6 +3,7 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import torch
 
 from vadv2.evaluation.evaluate import main as evaluate
@@ -93,6 +94,8 @@ def test_init_with_a_new_vocabulary_keeps_the_weights_and_the_token_transform(ti
     changed = {k for k, v in tuned.state_dict().items() if not torch.equal(v, start.state_dict()[k])}
     assert changed == {"planner.vocabulary"}
     assert train([*args, "--vocab-method", "fts", "--vocabulary", str(tmp_path / "vocabulary.npy")]) == 2
+    np.save(tmp_path / "short.npy", vocab[:5])
+    assert train([*args, "--vocabulary", str(tmp_path / "short.npy")]) == 2  # not the config's N
 
 
 def test_torchrun_ddp_two_processes(tiny_data, tmp_path):
