@@ -13,7 +13,7 @@ Arguments (all optional, `key=value` on the `serve run` line or `args:` in a Ser
     max_ongoing_requests          requests a replica holds at once (default 8); beyond it Ray queues
     max_queued_requests           Ray's queue bound (default 32): past it the proxy answers 503
     num_cpus                      CPUs reserved per replica (default: the threads setting, else 1)
-    any Settings field            e.g. threads=1, max_batch_size=1, model_dir=/models/vadv2/6:
+    any Settings field            e.g. threads=1, max_batch_size=1, model_dir=/models/vadv2/7:
                                   passed to each replica as VADV2_<FIELD>, validated at start-up
 
 Batching stays ours (`max_batch_size`, default 1), not Ray's @serve.batch: on CPU a batch of 8

@@ -102,14 +102,15 @@ FileKey = Literal[
 # validation scenes): the trajectory it ranks first keeps >= 0.95x fp32's top-1 probability in
 # >= 99.5 % of scenes (a swap inside a near-tie is allowed), |delta top-1 probability| p99 <= 0.01,
 # and at most 0.5 % of learned/fallback decisions flip at the switching threshold.
-# The switching threshold the service defaults to and the gate counts flips at. Chosen on
-# closed-loop validation seeds only, after calibration (models/default/closed-loop-val.md and
-# closed-loop-val-dense.md): on the 56 val episodes of the seven scene families 0.08, 0.11 and 0.17
-# never collided (1.7 / 3.5 / 7.5 % fallback), so they cannot separate thresholds; on 28 val
-# episodes of traffic denser than any in training (density 2.5) switching collided in 9 / 7 / 2 of
-# them. Pooled, fewest collisions within a 20 % fallback budget gives 0.17 (12.7 % fallback):
-# the confidence is worth most where the scene is unlike the training data.
-DEFAULT_CONFIDENCE_THRESHOLD = 0.17
+# The switching threshold the service defaults to and the gate counts flips at. Chosen for the
+# round-5 model on closed-loop validation seeds only, after calibration (models/default/
+# closed-loop-val.md and closed-loop-val-dense.md): on the 56 val episodes of the seven scene
+# families only 0.14 collided (once; 0.08-0.2 hand 1.4-10.6 % of steps to the fallback), so they
+# barely separate thresholds; on 28 val episodes of traffic denser than any in training (density
+# 2.5) switching collided in 7 / 5 / 4 / 3 / 2 of them at 0.08 / 0.11 / 0.14 / 0.17 / 0.2. Pooled,
+# fewest collisions within a 20 % fallback budget gives 0.2 (15 % fallback): the confidence is
+# worth most where the scene is unlike the training data.
+DEFAULT_CONFIDENCE_THRESHOLD = 0.2
 NEAR_TIE = 0.95
 # The quantised planner variants, fastest first: `auto` serves the first that passed its gate.
 QUANTISED_VARIANTS = ("int8", "int8_rerank")
