@@ -22,6 +22,7 @@ from .vocabulary import (
     discretization_error,
     load_vocabulary,
     save_vocabulary,
+    snap_to_demonstrations,
 )
 
 log = logging.getLogger("vadv2.train")
@@ -40,14 +41,10 @@ def prepare_vocabulary(args, config: VADv2Config, train: DemoSplit, out: Path) -
     if path.exists():
         return load_vocabulary(path)[0]
     actions = train.arrays["trajectory"]
-    drawn, report = {}, {}
-    for method in VOCAB_METHODS:
-        start = time.perf_counter()
-        drawn[method] = build_vocabulary(actions, config.vocab_size, method, seed=args.seed)
-        report[method] = {
-            **discretization_error(actions, drawn[method]),
-            "seconds": time.perf_counter() - start,
-        }
+    drawn = {m: build_vocabulary(actions, config.vocab_size, m, seed=args.seed) for m in ("fts", "kmeans")}
+    # k-medoids is that k-means snapped to demonstrations: fitted once, not again for it.
+    drawn["kmedoids"] = snap_to_demonstrations(actions, drawn["kmeans"])
+    report = {m: discretization_error(actions, v) for m, v in drawn.items()}
     method = args.vocab_method or VOCAB_METHODS[0]
     save_vocabulary(
         path,
