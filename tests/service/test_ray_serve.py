@@ -82,6 +82,9 @@ def test_two_replicas_serve_plans_and_share_the_load(tiny_model_dir, tmp_path, m
 
         # Backpressure: one replica holding one request with a one-slot Ray queue, loaded far
         # beyond what it serves, refuses the excess with 503 (Ray) or 429 (ours), never hangs.
+        # 200 requests in 1 s are far beyond one slot, and few enough that Ray's proxy drains the
+        # refusals on a 2-core machine busy with other work (600 at a 10 s client timeout: a third
+        # timed out at the client; at 60 s a few became the proxy's own 504 after ~30 s).
         serve.delete("vadv2")
         app = app_builder(
             {
@@ -102,11 +105,13 @@ def test_two_replicas_serve_plans_and_share_the_load(tiny_model_dir, tmp_path, m
                     "--mode",
                     "open",
                     "--rate",
-                    "300",
+                    "200",
                     "--duration",
-                    "2",
+                    "1",
                     "--payload",
                     "images",
+                    "--timeout",
+                    "60",
                     "--out",
                     str(out),
                 ]
