@@ -87,10 +87,21 @@ class Instrument:
             return await self.app(scope, receive, send)
         start = time.perf_counter()
         limit = self.state.settings.max_body_bytes
-        length = dict(scope["headers"]).get(b"content-length", b"")
+        headers = dict(scope["headers"])
+        length = headers.get(b"content-length", b"")
         if length.isdigit() and int(length) > limit:
             response = error_response(
                 413, "payload_too_large", f"body of {int(length)} bytes exceeds the limit of {limit}"
+            )
+            return await response(scope, receive, send)
+        encoding = headers.get(b"content-encoding", b"").strip().lower()
+        if encoding not in (b"", b"identity"):
+            # Decoders read the bytes as sent: a gzip body would fail as "not valid JSON".
+            response = error_response(
+                415,
+                "unsupported_media_type",
+                f"content-encoding {encoding.decode('latin-1')!r} is not supported; send the body uncompressed",
+                "Content-Encoding",
             )
             return await response(scope, receive, send)
         status = 500

@@ -106,21 +106,36 @@ def parse_json(body: bytes | memoryview):
         return json.loads(bytes(body))
     except RecursionError:
         raise InputError(None, "body nests deeper than the JSON parser allows", 400, "bad_request") from None
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+    except ValueError as exc:  # bad UTF-8, bad JSON, an integer beyond Python's 4300 digits
         raise InputError(None, f"body is not valid JSON ({exc})", 400, "bad_request") from None
 
 
+def _is_union_tag(part: int | str) -> bool:
+    # pydantic puts the union member it tried into an error's loc: "list[list[float]]",
+    # "B64Tensor", "function-before[...]", "int", the /plan form's tag. Field names are snake_case.
+    return isinstance(part, str) and (
+        part in PLAN_FORMS or part in ("str", "int", "float", "bool") or not part.islower() or "[" in part
+    )
+
+
 def validation_error(exc: ValidationError) -> InputError:
-    """pydantic's first error -> InputError naming the field (without the /plan form's tag); a
-    body that does not parse (pydantic's JSON parser, for validate_json) is a 400."""
-    first = exc.errors()[0]
+    """pydantic's errors -> one InputError naming the field (without union tags); a body that does
+    not parse (pydantic's JSON parser, for validate_json) is a 400. Of a union's errors, the one
+    that got deepest into the value is reported: a base64 tensor dict missing its dtype says so,
+    instead of the list member's "Input should be a valid array"."""
+    errors = exc.errors()
+    first = errors[0]
     if first["type"] == "json_invalid":
         return InputError(None, f"body is not valid JSON ({first['msg']})", 400, "bad_request")
-    loc = [str(p) for p in first["loc"]]
-    if loc and loc[0] in PLAN_FORMS:
-        loc = loc[1:]
-    where = ".".join(loc)
-    return InputError(where or None, f"{where}: {first['msg']}" if where else first["msg"])
+
+    def field(error) -> list[str]:
+        return [str(p) for p in error["loc"] if not _is_union_tag(p)]
+
+    head = field(first)
+    same = [e for e in errors if field(e)[: len(head)] == head]
+    best = max(same, key=lambda e: len(field(e)))  # the first of the deepest
+    where = ".".join(field(best))
+    return InputError(where or None, f"{where}: {best['msg']}" if where else best["msg"])
 
 
 def tensor_names(info: ModelInfo) -> set[str]:
@@ -148,8 +163,10 @@ def decode_plan_body(
         for key, text in metadata.items():
             try:
                 fields[key] = json.loads(text)
-            except (json.JSONDecodeError, RecursionError):
+            except (ValueError, RecursionError):  # ValueError: bad JSON, or over 4300 digits
                 fields[key] = text  # plain strings (navi="follow_lane", request_id) need no quoting
+            if key == "request_id" and not isinstance(fields[key], str):
+                fields[key] = text  # an id is text whatever it looks like: "123" is not the number
         try:
             req = PlanRequest.model_validate(fields)
         except ValidationError as exc:

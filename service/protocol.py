@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Discriminator, Field, Strict, Tag
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Discriminator, Field, Strict, Tag
 
 from vadv2.contract.manifest import Parity, TensorSpec
 
@@ -28,8 +28,19 @@ MAX_COORD_M = 1000.0  # candidate trajectory coordinates
 # large for a float is refused as "not a valid number" instead of overflowing later.
 Number = Annotated[float, Strict()]
 Flag = Annotated[bool, Strict()]
-# Integers are lax: JSON Schema counts 47.0 as an integer, so the server must too (47.5 is refused).
-Pixel = Annotated[int, Field(ge=0, le=255)]
+
+
+def _json_integer(value: Any) -> Any:
+    # pydantic's lax int would read true as 1 and "5" as 5: a navi of true became class 1.
+    if isinstance(value, (bool, str, bytes)):
+        raise ValueError("must be a JSON integer, not a boolean or a string")
+    return value
+
+
+# Integers are otherwise lax: JSON Schema counts 47.0 as an integer, so the server must too (47.5
+# is refused).
+Integer = Annotated[int, BeforeValidator(_json_integer)]
+Pixel = Annotated[Integer, Field(ge=0, le=255)]
 
 
 class Request(BaseModel):
@@ -40,7 +51,7 @@ class B64Tensor(Request):
     """A tensor as base64 of its little-endian bytes, row-major."""
 
     b64: str = Field(description="base64 of len = prod(shape) * itemsize bytes")
-    shape: list[Annotated[int, Field(ge=0)]] = Field(max_length=8)
+    shape: list[Annotated[Integer, Field(ge=0)]] = Field(max_length=8)
     dtype: Literal["float32", "float64", "float16", "int64", "int32", "uint8", "bool"]
 
 
@@ -54,19 +65,19 @@ ImageStack = Annotated[
 
 
 class PlanOptions(Request):
-    top_k: int = Field(
+    top_k: Integer = Field(
         5, ge=1, description="number of ranked trajectories to return (bounded by the server's max_top_k)"
     )
-    return_distribution: bool = Field(
+    return_distribution: Flag = Field(
         False, description="also return the probability of every vocabulary entry"
     )
-    confidence_threshold: float | None = Field(
+    confidence_threshold: Number | None = Field(
         None,
         ge=0,
         le=1,
         description="override the server's fallback threshold (must lie in the server's allowed range)",
     )
-    deadline_ms: float | None = Field(
+    deadline_ms: Number | None = Field(
         None,
         gt=0,
         allow_inf_nan=False,  # an infinite deadline would hold a queue slot forever
@@ -83,7 +94,7 @@ class SceneGroupInput(Request):
 
 
 class PlanInputs(PlanOptions):
-    navi: str | int | list[Number] = Field(
+    navi: str | Integer | list[Number] = Field(
         description="navigation command: class name, class index, or one-hot vector"
     )
     ego_state: dict[str, Number] | list[Number] = Field(
@@ -111,7 +122,7 @@ class ImagePlanRequest(PlanInputs):
     """Plan from sensor images (the encoder runs first)."""
 
     images: ImageStack
-    rule_filter: bool = Field(
+    rule_filter: Flag = Field(
         False,
         description="rule-based wrapper: drop trajectories that hit the encoder's predicted agents (along their "
         "most likely motion) or leave its predicted lanes before ranking",
@@ -135,9 +146,9 @@ class PlanRequest(PlanOptions):
     __metadata__, each value a JSON text or a plain string; navi and ego_state may come as tensors
     instead), and of in-process callers that hand `decode` their arrays."""
 
-    navi: str | int | list[Number] | None = None
+    navi: str | Integer | list[Number] | None = None
     ego_state: dict[str, Number] | list[Number] | None = None
-    rule_filter: bool = False
+    rule_filter: Flag = False
 
 
 class Waypoint(BaseModel):

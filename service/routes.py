@@ -41,7 +41,7 @@ router = APIRouter()
 async def plan(request: Request, st: StateDep) -> Response:
     """Plan from an encoded scene or from sensor images."""
     arrival = time.monotonic()
-    ctype = request.headers.get("content-type", "application/json").split(";")[0].strip()
+    ctype = request.headers.get("content-type", "application/json").split(";")[0].strip().lower()
     job = await st.decode(request, decode_plan_body, ctype, arrival)
     [(row, started)] = await st.run(request, [job], "scene")
     response = encode(job, row, st.engine.info, started)

@@ -16,7 +16,8 @@ def default_model_dir() -> Path:
     """The shipped default model: the newest version under service/model_repository/vadv2."""
     root = Path(__file__).resolve().parent / "model_repository" / "vadv2"
     versions = sorted(
-        (p for p in root.glob("*") if p.is_dir() and p.name.isdigit()), key=lambda p: int(p.name)
+        (p for p in root.glob("*") if p.is_dir() and p.name.isascii() and p.name.isdigit()),
+        key=lambda p: int(p.name),
     )
     return versions[-1] if versions else root / "1"
 

@@ -116,10 +116,13 @@ def from_image(name: str, b64: str, height: int, width: int) -> np.ndarray:
     """A base64 PNG or JPEG frame -> (H, W) uint8 grey; refuses other formats, sizes and bombs."""
     from PIL import Image, UnidentifiedImageError
 
+    if not isinstance(b64, str):
+        raise InputError(name, "expected a base64 string")
     try:
-        if not isinstance(b64, str):
-            raise InputError(name, "expected a base64 string")
         raw = base64.b64decode(b64, validate=True)
+    except (binascii.Error, ValueError):
+        raise InputError(name, "not valid base64") from None
+    try:
         with Image.open(io.BytesIO(raw)) as img:
             if img.format not in ("PNG", "JPEG"):
                 raise InputError(name, f"expected a PNG or JPEG image, got {img.format}")
@@ -129,14 +132,13 @@ def from_image(name: str, b64: str, height: int, width: int) -> np.ndarray:
                     f"expected a {width}x{height} (width x height) image, got {img.size[0]}x{img.size[1]}",
                 )
             return np.asarray(img.convert("L"), dtype=np.uint8)
-    except (binascii.Error, ValueError) as exc:
-        if isinstance(exc, InputError):
-            raise
-        raise InputError(name, "not valid base64") from None
     except Image.DecompressionBombError:
         # Raised by Image.open itself for a header claiming a huge size, before our size check.
         raise InputError(
             name, f"expected a {width}x{height} image; this one claims far more pixels"
         ) from None
-    except (UnidentifiedImageError, OSError, SyntaxError):
+    except InputError:
+        raise
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError):
+        # ValueError: Pillow's own limits, e.g. a text chunk that inflates past MAX_TEXT_MEMORY.
         raise InputError(name, "corrupt or unreadable image data") from None

@@ -129,7 +129,8 @@ def decode_v2_body(body: bytes, header_length: str | None, arrival: float, *, in
     one PlanJob per batch row). Runs in a decode worker for large bodies."""
     if header_length is None:
         header_len = len(body)
-    elif header_length.isdigit() and int(header_length) <= len(body):
+    # isdecimal, not isdigit: '²' is a digit that int() refuses.
+    elif header_length.isascii() and header_length.isdecimal() and int(header_length) <= len(body):
         header_len = int(header_length)
     else:
         raise InputError(
@@ -138,7 +139,17 @@ def decode_v2_body(body: bytes, header_length: str | None, arrival: float, *, in
             400,
             "bad_request",
         )
-    payload = parse_json(memoryview(body)[:header_len])
+    try:
+        payload = parse_json(memoryview(body)[:header_len])
+    except InputError as exc:
+        if header_length is None:
+            raise
+        raise InputError(
+            "Inference-Header-Content-Length",
+            f"the first {header_len} bytes must be the JSON header: {exc.message}",
+            400,
+            "bad_request",
+        ) from None
     try:
         req = V2InferRequest.model_validate(payload)
     except ValidationError as exc:
@@ -156,6 +167,8 @@ def decode_v2_body(body: bytes, header_length: str | None, arrival: float, *, in
 def _decode_inputs(req: V2InferRequest, binary: memoryview, max_elements: int) -> dict[str, np.ndarray]:
     out, offset = {}, 0
     for t in req.inputs:
+        if t.name in out:
+            raise InputError(t.name, "given twice; each input once")
         dtype = V2_DTYPES.get(t.datatype)
         if dtype is None:
             raise InputError(
@@ -176,12 +189,22 @@ def _decode_inputs(req: V2InferRequest, binary: memoryview, max_elements: int) -
             if t.data is None:
                 raise InputError(t.name, "needs data or parameters.binary_data_size")
             try:
+                # Read as JSON gave it first: numpy would turn the string "false" into True.
+                kind = np.asarray(t.data).dtype.kind
+                if kind not in ("b" if t.datatype == "BOOL" else "iuf"):
+                    raise ValueError(kind)
                 arr = np.asarray(t.data, dtype=dtype).reshape(t.shape)
             except (TypeError, ValueError, OverflowError, RecursionError):
+                form = "true/false" if t.datatype == "BOOL" else "JSON numbers"
                 raise InputError(
-                    t.name, f"data does not fill shape {t.shape} with {t.datatype} values"
+                    t.name, f"data does not fill shape {t.shape} with {t.datatype} values ({form})"
                 ) from None
         out[t.name] = arr
+    if offset != len(binary):
+        raise InputError(
+            "inputs",
+            f"the body has {len(binary) - offset} bytes after the last binary tensor's binary_data_size",
+        )
     return out
 
 
@@ -215,16 +238,13 @@ def _jobs(info, settings, tensors: dict[str, np.ndarray], request_id, arrival: f
         c = parse_array("candidates", cands[i], "float32", 3, max_abs=MAX_COORD_M)
         if c.shape[1:] != (t, 2) or len(c) > settings.max_candidates:
             raise InputError("candidates", f"expected (B, K, {t}, 2) with K <= {settings.max_candidates}")
-        try:
-            ego = info.spec.ego_state(tensors["ego_state"][i])
-        except ValueError as exc:
-            raise InputError("ego_state", str(exc)) from None
+        ego = info.spec.ego_state(tensors["ego_state"][i])  # InputError naming ego_state
         if np.abs(ego).max(initial=0) > MAX_INPUT_ABS:
             raise InputError("ego_state", f"values beyond +-{MAX_INPUT_ABS:g}")
         jobs.append(
             PlanJob(
                 request_id=f"{request_id or 'v2'}[{i}]",
-                navi=parse_navi(info, tensors["navi"][i].astype(np.float32)),
+                navi=parse_navi(info, tensors["navi"][i]),  # a (C,) one-hot row or a class index
                 ego_state=ego,
                 candidates=c,
                 scene=scene,

@@ -118,6 +118,21 @@ def catalogue(info):
         ("empty group v2", V2, json.dumps(v2_body(info, map_tokens={"shape": [1, 0, d], "datatype": "FP32", "data": []}, map_mask={"shape": [1, 0], "datatype": "BOOL", "data": []})).encode(), JSON, "map"),
         # 9. envelope for the router's own errors
         ("unknown path", "/nope", b"{}", JSON, None),
+        # 14. found by an adversarial probe (session 9): once 500s, wrong fields, or silent acceptance
+        ("v2 header length a unicode digit", V2, json.dumps(v2_body(info)).encode(), {**JSON, "Inference-Header-Content-Length": "\u00b2".encode("latin-1")}, "Inference-Header-Content-Length"),
+        ("v2 header length that lies", V2, json.dumps(v2_body(info)).encode(), {**JSON, "Inference-Header-Content-Length": str(len(json.dumps(v2_body(info))) - 3)}, "Inference-Header-Content-Length"),
+        ("5000-digit integer, v2", V2, json.dumps(v2_body(info)).replace("[20, 0, 0, 0, 0]", "[" + "1" * 5000 + ", 0, 0, 0, 0]").encode(), JSON, None),
+        ("5000-digit integer, safetensors metadata", "/plan", safetensors_body({"__metadata__": {"top_k": "1" * 5000}}), ST, "top_k"),
+        ("navi true", "/plan", json.dumps({**scene(info), "navi": True}).encode(), JSON, "navi"),
+        ("top_k true", "/plan", json.dumps({**scene(info), "top_k": True}).encode(), JSON, "top_k"),
+        ("top_k a string", "/plan", json.dumps({**scene(info), "top_k": "5"}).encode(), JSON, "top_k"),
+        ("v2 bool mask as strings", V2, json.dumps(v2_body(info, map_mask={"shape": [1, info["scene_groups"][0]["default_size"]], "datatype": "BOOL", "data": ["false"] * info["scene_groups"][0]["default_size"]})).encode(), JSON, "map_mask"),
+        ("v2 numbers as strings", V2, json.dumps(v2_body(info, ego_state={"shape": [1, 5], "datatype": "FP32", "data": ["20", 0, 0, 0, 0]})).encode(), JSON, "ego_state"),
+        ("v2 input given twice", V2, json.dumps({"inputs": v2_body(info)["inputs"] + v2_body(info)["inputs"][-1:]}).encode(), JSON, "ego_state"),
+        ("v2 bytes after the binary tensors", V2, json.dumps(v2_body(info)).encode() + b"\0" * 8, {**JSON, "Inference-Header-Content-Length": str(len(json.dumps(v2_body(info))))}, "inputs"),
+        ("b64 tensor without dtype", "/plan", json.dumps(scene(info, map={"tokens": {"b64": "", "shape": [0]}})).encode(), JSON, "scene.map.tokens.dtype"),
+        ("ego_state with a string", "/plan", json.dumps({**scene(info), "ego_state": [1, 2, "x", 4, 5]}).encode(), JSON, "ego_state.2"),
+        ("gzip body", "/plan", json.dumps(scene(info)).encode(), {**JSON, "Content-Encoding": "gzip"}, "Content-Encoding"),
         # 13. safetensors refuses what JSON refuses
         ("safetensors unknown tensor", "/plan", safetensors_body({**st_ok, "bogus": {"dtype": "F32", "shape": [1], "data_offsets": [24, 28]}}, b"\0" * 28), ST, "bogus"),
         ("safetensors overlapping offsets", "/plan", safetensors_body({**st_ok, "ego_state": {"dtype": "F32", "shape": [5], "data_offsets": [0, 20]}}, b"\0" * 24), ST, "body"),
@@ -139,6 +154,8 @@ def test_bad_input_catalogue_answers_4xx_in_the_envelope(server, info):
             400 <= r.status_code < 500
             and err is not None
             and set(err) == {"code", "type", "message", "field", "request_id"}
+            # the field as a client names it, without pydantic's union members
+            and not any(tag in (err["field"] or "") for tag in ("list[", "dict[", "B64Tensor", "function-"))
         )
         if not ok or (field is not None and field not in (err["field"] or "")):
             failures.append((name, path, r.status_code, r.text[:300]))
@@ -151,6 +168,30 @@ def test_bad_input_catalogue_answers_4xx_in_the_envelope(server, info):
     )
     assert httpx.get(server.url + "/readyz").status_code == 200
     assert httpx.post(server.url + "/plan", json=scene(info), timeout=30).status_code == 200
+    # Media types are case-insensitive; a v2 navi may be a class index as /plan's may.
+    upper = {"content-type": "Application/JSON"}
+    assert httpx.post(server.url + "/plan", content=json.dumps(scene(info)), headers=upper).status_code == 200
+    index = v2_body(info, navi={"shape": [1], "datatype": "INT64", "data": [0]})
+    r = httpx.post(server.url + V2, json=index, timeout=30)
+    assert (
+        r.status_code == 200
+        and r.json() == httpx.post(server.url + V2, json=v2_body(info), timeout=30).json()
+    )
+    # A request id in safetensors metadata is text, whatever it looks like.
+    d = info["scene_groups"][0]["d_model"]
+    tensors, offset = {}, 0
+    for g in info["scene_groups"]:
+        size = g["default_size"] * d * 4
+        tensors[f"{g['name']}_tokens"] = {
+            "dtype": "F32",
+            "shape": [g["default_size"], d],
+            "data_offsets": [offset, offset + size],
+        }
+        offset += size
+    meta = {"navi": "follow_lane", "ego_state": "[20, 0, 0, 0, 0]", "request_id": "123"}
+    body = safetensors_body({"__metadata__": meta, **tensors}, b"\0" * offset)
+    r = httpx.post(server.url + "/plan", content=body, headers=ST, timeout=30)
+    assert r.status_code == 200 and r.json()["request_id"] == "123", r.text
     assert rss_mb(pid) - before < 100
     metrics = httpx.get(server.url + "/metrics").text
     assert 'status_class="5xx"' not in metrics

@@ -127,6 +127,18 @@ def test_truncated_png_is_refused_when_its_pixels_are_read():
     check(e, "images[0]", "corrupt or unreadable image data")
 
 
+def test_text_chunk_bomb_is_a_corrupt_image_not_bad_base64():
+    # A right-sized PNG carrying a zTXt chunk that inflates past Pillow's text limit: Pillow
+    # raises ValueError, which once fell into the base64 branch's message.
+    raw = base64.b64decode(encoded(Image.fromarray(frame()), "PNG"))
+    text = b"k\0\0" + zlib.compress(b"\0" * (8 << 20))
+    ztxt = struct.pack(">I", len(text)) + b"zTXt" + text + struct.pack(">I", zlib.crc32(b"zTXt" + text))
+    bomb = raw[:33] + ztxt + raw[33:]  # after the signature and IHDR
+    with pytest.raises(InputError) as e:
+        from_image("images[0]", base64.b64encode(bomb).decode(), H, W)
+    check(e, "images[0]", "corrupt or unreadable image data")
+
+
 @pytest.mark.parametrize("b64", ["not base64 at all!", "iVBORw0KGgo=x", "QUJ"])
 def test_non_base64_frames_are_refused(b64):
     with pytest.raises(InputError) as e:
