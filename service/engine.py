@@ -76,6 +76,8 @@ def load_manifest(model_dir: Path) -> ModelInfo:
         raise ModelDirError(
             f"{vocab_path}: expected a {list(expected)} vocabulary, got shape {list(vocabulary.shape)}"
         )
+    if not np.isfinite(vocabulary).all():
+        raise ModelDirError(f"{vocab_path}: the vocabulary holds NaN or Inf")
     groups = [(g.name, g.size) for g in config.active_groups]
     return ModelInfo(
         manifest=manifest, vocabulary=vocabulary, spec=FeatureSpec.from_config(config), groups=groups
@@ -121,6 +123,20 @@ class Engine:
             raise ModelDirError(
                 f"{model_dir}: onnxruntime cannot load the graphs ({str(exc).splitlines()[0][:200]})"
             ) from None
+        # A graph swapped for another (the checksums redone) would load and fail per request.
+        for key, session, spec in (
+            (planner_key(planner_variant), self.planner, manifest.planner),
+            ("encoder", self.encoder, manifest.encoder),
+        ):
+            for side, got, want in (
+                ("inputs", session.get_inputs(), spec.inputs),
+                ("outputs", session.get_outputs(), spec.outputs),
+            ):
+                if [t.name for t in got] != [t.name for t in want]:
+                    raise ModelDirError(
+                        f"{model_dir}: the {key} graph's {side} {[t.name for t in got]} are not the "
+                        f"manifest's {[t.name for t in want]}"
+                    )
         self.encoder_outputs = [o.name for o in self.encoder.get_outputs()]
 
     @classmethod

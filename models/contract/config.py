@@ -7,7 +7,9 @@ manifests as plain JSON (`to_dict` / `from_dict`), so it holds only numbers, str
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
+from numbers import Integral, Real
 
 # CARLA's high-level route commands (VOID dropped); highway-env scenes use follow_lane and the
 # lane-change commands, intersections the turns.
@@ -28,6 +30,14 @@ EGO_STATE_FIELDS = (
     "yaw_rate",  # rad/s, counter-clockwise positive
     "steering",  # rad, front-wheel angle, left positive
 )
+
+
+def _is_int(value) -> bool:
+    return isinstance(value, Integral) and not isinstance(value, bool)
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, Real) and not isinstance(value, bool)
 
 
 @dataclass(frozen=True)
@@ -95,6 +105,33 @@ class VADv2Config:
     map_weight: float = 1.0
 
     def __post_init__(self) -> None:
+        # A manifest or checkpoint is read into this class: a bad value must be a ValueError here,
+        # not a ZeroDivisionError or a silently served nonsense later.
+        positive = (
+            "vocab_size", "num_waypoints", "d_model", "num_heads", "ffn_dim", "num_decoder_layers",
+            "num_frequencies", "image_history", "image_height", "image_width", "agent_motion_modes",
+            "map_points", "scene_encoder_layers",
+        )  # fmt: skip
+        for name in positive:
+            value = getattr(self, name)
+            if not _is_int(value) or value < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        if not _is_int(self.train_vocab_subset) or self.train_vocab_subset < 0:
+            raise ValueError(f"train_vocab_subset must be an integer >= 0, got {self.train_vocab_subset!r}")
+        for name in ("dt", "image_scale"):
+            value = getattr(self, name)
+            if not _is_number(value) or not math.isfinite(value) or value <= 0:
+                raise ValueError(f"{name} must be a positive number, got {value!r}")
+        if not _is_number(self.dropout) or not 0 <= self.dropout < 1:
+            raise ValueError(f"dropout must lie in [0, 1), got {self.dropout!r}")
+        for name in ("navi_classes", "ego_state_fields", "map_classes"):
+            value = getattr(self, name)
+            if not value or not all(isinstance(v, str) and v for v in value):
+                raise ValueError(f"{name} must be a non-empty list of names, got {value!r}")
+        if not self.cnn_channels or not all(_is_int(c) and c > 0 for c in self.cnn_channels):
+            raise ValueError(f"cnn_channels must be positive integers, got {self.cnn_channels!r}")
+        if not all(_is_int(g.size) and g.size >= 0 for g in self.scene_groups):
+            raise ValueError(f"scene group sizes must be integers >= 0, got {self.scene_groups!r}")
         if self.d_model % self.num_heads:
             raise ValueError(f"d_model={self.d_model} must be divisible by num_heads={self.num_heads}")
         if self.planner not in ("probabilistic", "deterministic"):

@@ -257,4 +257,9 @@ class Manifest(_Strict):
                     raise ManifestError(
                         f"{model_dir}: {entry.path} does not match its manifest checksum (corrupt or replaced)"
                     )
+            # The model's identity in every response: it must be the files' combined checksum.
+            if manifest.checksum != cls.combined_checksum(manifest.files):
+                raise ManifestError(
+                    f"{path}: checksum {manifest.checksum[:12]}... is not the combined checksum of its files"
+                )
         return manifest

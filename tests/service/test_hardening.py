@@ -2,6 +2,7 @@
 answers 4xx in the envelope naming the field, the limits hold while reading, the event loop keeps
 answering while large bodies decode, departed clients are not errors, SIGTERM exits 0."""
 
+import hashlib
 import json
 import os
 import signal
@@ -351,7 +352,18 @@ def test_sigterm_exits_0_after_draining(tiny_model_dir):
 
 
 @pytest.mark.parametrize(
-    "damage", ["no_planner_spec", "old_schema", "bad_config", "pickled_vocabulary", "corrupt_graph"]
+    "damage",
+    [
+        "no_planner_spec",
+        "old_schema",
+        "bad_config",
+        "zero_heads",
+        "pickled_vocabulary",
+        "nan_vocabulary",
+        "corrupt_graph",
+        "swapped_graph",
+        "wrong_checksum",
+    ],
 )
 def test_bad_model_directory_is_one_line_and_exit_2(tiny_model_dir, tmp_path, damage):
     import shutil
@@ -367,19 +379,42 @@ def test_bad_model_directory_is_one_line_and_exit_2(tiny_model_dir, tmp_path, da
         manifest["manifest_schema"] = 1
     elif damage == "bad_config":
         manifest["config"]["scene_groups"] = [{"name": "map", "size": 16}]  # no agent or image group
+    elif damage == "zero_heads":
+        manifest["config"]["num_heads"] = 0  # was a ZeroDivisionError traceback
     elif damage == "pickled_vocabulary":
         np.save(model / "vocabulary.npy", np.array([{"a": 1}], dtype=object), allow_pickle=True)
         manifest["files"]["vocabulary"]["sha256"] = sha256_file(model / "vocabulary.npy")
-    else:
+    elif damage == "nan_vocabulary":
+        vocab = np.load(model / "vocabulary.npy")
+        vocab[0, 0, 0] = np.nan
+        np.save(model / "vocabulary.npy", vocab)
+        manifest["files"]["vocabulary"]["sha256"] = sha256_file(model / "vocabulary.npy")
+    elif damage in ("corrupt_graph", "swapped_graph"):
         path = model / manifest["files"]["planner"]["path"]
-        path.write_bytes(b"not an onnx graph")
+        if damage == "corrupt_graph":
+            path.write_bytes(b"not an onnx graph")
+        else:  # the encoder where the planner should be: loads, then fails every request
+            shutil.copy(model / manifest["files"]["encoder"]["path"], path)
         manifest["files"]["planner"]["sha256"] = sha256_file(path)
         for key in list(manifest["files"]):
             if key.startswith("planner") and key != "planner":
                 del manifest["files"][key]
+    # Each damage meets its own check: the combined checksum is redone, but for the one that
+    # damages it.
+    combined = "".join(f["sha256"] for f in manifest["files"].values())
+    manifest["checksum"] = (
+        "0" * 64 if damage == "wrong_checksum" else hashlib.sha256(combined.encode()).hexdigest()
+    )
     (model / "manifest.json").write_text(json.dumps(manifest))
     out = subprocess.run([sys.executable, "-m", "vadv2.service.cli", "--model-dir", str(model)],
                          capture_output=True, text=True, timeout=120, env={**os.environ})  # fmt: skip
     assert out.returncode == 2
     lines = (out.stdout + out.stderr).strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in lines[0] and str(model) in lines[0], lines
+    expected = {
+        "zero_heads": "num_heads",
+        "nan_vocabulary": "NaN",
+        "swapped_graph": "inputs",
+        "wrong_checksum": "combined checksum",
+    }
+    assert expected.get(damage, "") in lines[0], lines
