@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from vadv2.contract.arguments import integer_at_least, model_name, probability, version_number
 from vadv2.contract.manifest import (
     DEFAULT_CONFIDENCE_THRESHOLD,
     QUANTISED_VARIANTS,
@@ -357,8 +358,10 @@ def main(argv: list[str] | None = None) -> int:
         default="runs/model_repository",
         help="repository root; writes OUT/NAME/VERSION (default runs/model_repository)",
     )
-    parser.add_argument("--name", default="vadv2", help="model name (default vadv2)")
-    parser.add_argument("--version", help="version folder (default: one above the highest existing)")
+    parser.add_argument("--name", type=model_name, default="vadv2", help="model name (default vadv2)")
+    parser.add_argument(
+        "--version", type=version_number, help="version folder (default: one above the highest existing)"
+    )
     parser.add_argument(
         "--no-int8",
         dest="int8",
@@ -372,7 +375,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument(
         "--threshold",
-        type=float,
+        type=probability,
         default=DEFAULT_CONFIDENCE_THRESHOLD,
         help=f"switching threshold at which parity counts flipped decisions (default {DEFAULT_CONFIDENCE_THRESHOLD})",
     )
@@ -386,7 +389,10 @@ def main(argv: list[str] | None = None) -> int:
         help="vadv2-data folder: check parity on its validation samples (default: seeded random scenes)",
     )
     parser.add_argument(
-        "--parity-samples", type=int, default=256, help="samples for the parity checks and gate (default 256)"
+        "--parity-samples",
+        type=integer_at_least(1),
+        default=256,
+        help="samples for the parity checks and gate (default 256)",
     )
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
@@ -404,7 +410,7 @@ def main(argv: list[str] | None = None) -> int:
             args.force,
             args.threshold,
         )
-    except (CheckpointError, ParityError, FileExistsError, FileNotFoundError, ValueError) as exc:
+    except (CheckpointError, ParityError, OSError, ValueError) as exc:  # OSError: --out is a file, ...
         print(f"vadv2-export: error: {exc}", file=sys.stderr)  # noqa: T201
         return 2
     print(target)  # noqa: T201  (the one line scripts read: where the model went)

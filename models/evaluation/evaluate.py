@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from vadv2.contract.arguments import integer_at_least, positive_number, probabilities, probability
 from vadv2.contract.config import VADv2Config
 from vadv2.contract.features import FeatureSpec
 from vadv2.models.checkpoint import CheckpointError, load_checkpoint
@@ -337,7 +338,9 @@ def main(argv: list[str] | None = None) -> int:
     cl.add_argument(
         "--policies", default=",".join(POLICIES), help=f"comma-separated, from {','.join(POLICIES)}"
     )
-    cl.add_argument("--episodes", type=int, default=50, help="episodes per policy (default 50)")
+    cl.add_argument(
+        "--episodes", type=integer_at_least(1), default=50, help="episodes per policy (default 50)"
+    )
     cl.add_argument(
         "--split", default="test", choices=sorted(SEED_BASE), help="closed-loop seed range (default test)"
     )
@@ -348,14 +351,18 @@ def main(argv: list[str] | None = None) -> int:
         help="comma-separated scene families or highway-env ids, in rotation",
     )
     cl.add_argument("--env-config", help="JSON object of highway-env configuration overrides")
-    cl.add_argument("--duration", type=float, default=30.0, help="episode length in seconds (default 30)")
     cl.add_argument(
-        "--threshold", type=float, help="confidence threshold of vadv2-switch (default: the service's)"
+        "--duration", type=positive_number, default=30.0, help="episode length in seconds (default 30)"
     )
     cl.add_argument(
-        "--thresholds", help="comma-separated thresholds for the switching study (vadv2-switch at each)"
+        "--threshold", type=probability, help="confidence threshold of vadv2-switch (default: the service's)"
     )
-    cl.add_argument("--workers", type=int, default=2, help="episode processes (default 2)")
+    cl.add_argument(
+        "--thresholds",
+        type=probabilities,
+        help="comma-separated thresholds for the switching study (vadv2-switch at each)",
+    )
+    cl.add_argument("--workers", type=integer_at_least(1), default=2, help="episode processes (default 2)")
     cl.add_argument("--threads", type=int, default=1, help="inference threads per process (default 1)")
     cl.add_argument(
         "--out",

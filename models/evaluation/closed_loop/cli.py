@@ -39,7 +39,7 @@ def run(args) -> int:
     except ValueError as exc:
         print(f"vadv2-eval: error: --env-config: {exc}", file=sys.stderr)
         return 2
-    thresholds = [float(t) for t in args.thresholds.split(",")] if args.thresholds else []
+    thresholds = args.thresholds or []
     if args.url:
         source = PlannerSource(url=args.url)
     else:

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from vadv2.contract.config import VADv2Config
+from vadv2.contract.arguments import integer_at_least, positive_number
 
 log = logging.getLogger(__name__)
 
@@ -141,12 +142,12 @@ def main(argv: list[str] | None = None, drivers: Mapping[str, Driver] | None = N
         description="Generate expert driving demonstrations from highway-env into sharded .npz files plus a manifest.",
     )
     parser.add_argument("--out", default="data/demos", help="output folder (default data/demos)")
-    parser.add_argument("--train-episodes", type=int, default=800, help="training episodes (default 800)")
-    parser.add_argument("--val-episodes", type=int, default=60, help="validation episodes (default 60)")
-    parser.add_argument("--test-episodes", type=int, default=60, help="test episodes (default 60)")
+    parser.add_argument("--train-episodes", type=integer_at_least(0), default=800, help="training episodes (default 800)")
+    parser.add_argument("--val-episodes", type=integer_at_least(0), default=60, help="validation episodes (default 60)")
+    parser.add_argument("--test-episodes", type=integer_at_least(0), default=60, help="test episodes (default 60)")
     parser.add_argument("--scenes", default=",".join(_default_scenes()), help="comma-separated scene families")
-    parser.add_argument("--duration", type=float, default=30.0, help="episode length in seconds (default 30)")
-    parser.add_argument("--workers", type=int, default=2, help="worker processes (default 2: both cores)")
+    parser.add_argument("--duration", type=positive_number, default=30.0, help="episode length in seconds (default 30)")
+    parser.add_argument("--workers", type=integer_at_least(1), default=2, help="worker processes (default 2: both cores)")
     parser.add_argument("--tiny", action="store_true", help="use the tiny test model's sensor size")
     parser.add_argument(
         "--driver", default="expert", choices=tuple(drivers),
@@ -156,7 +157,7 @@ def main(argv: list[str] | None = None, drivers: Mapping[str, Driver] | None = N
     )
     parser.add_argument("--planner-dir", help="exported model directory that drives with --driver vadv2 (default: the shipped one)")
     parser.add_argument(
-        "--seed-offset", type=int, default=0,
+        "--seed-offset", type=integer_at_least(0), default=0,
         help="added to every split's seeds, so recovery rounds visit episodes of their own (default 0)",
     )
     args = parser.parse_args(argv)

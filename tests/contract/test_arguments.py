@@ -1,0 +1,31 @@
+"""The command lines refuse bad values at parse time (argparse's usage line, exit 2), before any
+work: a negative episode count or a NaN duration once started workers that never finished."""
+
+import pytest
+
+from vadv2.evaluation.evaluate import main as eval_main
+from vadv2.exporter.export import main as export_main
+from vadv2.models.data.generate import main as data_main
+
+
+@pytest.mark.parametrize(
+    ("main", "argv", "message"),
+    [
+        (export_main, ["x.pt", "--threshold", "2"], "--threshold: expected a number in [0, 1]"),
+        (export_main, ["x.pt", "--threshold", "nan"], "--threshold: expected a finite number"),
+        (export_main, ["x.pt", "--version", "../../x"], "--version: expected a version number"),
+        (export_main, ["x.pt", "--name", "../esc"], "--name: expected a model name"),
+        (export_main, ["x.pt", "--parity-samples", "0"], "--parity-samples: expected an integer >= 1"),
+        (data_main, ["--train-episodes", "-5"], "--train-episodes: expected an integer >= 0"),
+        (data_main, ["--duration", "nan"], "--duration: expected a finite number"),
+        (data_main, ["--workers", "0"], "--workers: expected an integer >= 1"),
+        (eval_main, ["closed-loop", "--episodes", "-5"], "--episodes: expected an integer >= 1"),
+        (eval_main, ["closed-loop", "--thresholds", "0.1,x"], "--thresholds: expected a number"),
+        (eval_main, ["closed-loop", "--threshold", "3"], "--threshold: expected a number in [0, 1]"),
+    ],
+)
+def test_bad_values_are_usage_errors(main, argv, message, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main(argv)
+    assert exit_.value.code == 2
+    assert message in capsys.readouterr().err
