@@ -2,7 +2,8 @@
 
 Binary transport (safetensors body) by default, JSON selectable. Connection pooling through one
 httpx client, timeouts, and retries with exponential backoff and full jitter on 429 / 503 (and
-connection errors), honouring Retry-After; 4xx other than 429 is never retried.
+connection errors), honouring Retry-After; 4xx other than 429, and a read timeout (the server has the
+request), are never retried.
 """
 
 from __future__ import annotations
@@ -61,6 +62,24 @@ class Plan:
     def learned_trajectory(self) -> np.ndarray | None:
         """The top-1 trajectory (T, 2), or None when the server says fall back to the rule-based planner."""
         return self.trajectories[0] if self.use_learned else None
+
+    @classmethod
+    def from_http(cls, response: httpx.Response) -> Plan:
+        """A 200 answer -> Plan; an answer that is not a whole, finite plan is a ServerError (a
+        proxy's page, a truncated body, another server on the port), not a KeyError."""
+        try:
+            plan = cls.from_response(response.json())
+        except (ValueError, KeyError, TypeError, IndexError) as exc:
+            raise ServerError(
+                f"{response.status_code} answer is not a plan ({type(exc).__name__}: {str(exc)[:200]}): "
+                f"{response.text[:200]!r}",
+                status=response.status_code,
+            ) from None
+        if not (np.isfinite(plan.trajectories).all() and np.isfinite(plan.probabilities).all()):
+            raise ServerError(
+                "the plan holds NaN or Inf", status=response.status_code, request_id=plan.request_id
+            )
+        return plan
 
     @classmethod
     def from_response(cls, body: dict) -> Plan:
@@ -188,6 +207,10 @@ class _Base:
 
     def _backoff(self, attempt: int, exc: Exception) -> float:
         """Seconds to wait before the next try; raises when this was the last one."""
+        if isinstance(exc, httpx.ReadTimeout):
+            # The server has the request and is slow: another try would only add to its load and
+            # multiply the caller's wait.
+            raise ServerError(f"no answer from {self.url} within the {self.timeout:g} s timeout") from exc
         if attempt == self.retry.attempts - 1:
             if isinstance(exc, httpx.TransportError):
                 raise ServerError(f"cannot reach {self.url}: {exc}") from exc
@@ -248,10 +271,10 @@ class PlannerClient(_Base):
         **options,
     ) -> Plan:
         """Plan from an encoded scene: {group: tokens (M, D) float32 or (tokens, mask (M,) bool)}."""
-        return Plan.from_response(
+        return Plan.from_http(
             self._send(
                 "POST", "/plan", self._body(dict(scene=scene, ego_state=ego_state, navi=navi, **options))
-            ).json()
+            )
         )
 
     def plan_images(
@@ -262,10 +285,10 @@ class PlannerClient(_Base):
         **options,
     ) -> Plan:
         """Plan from sensor frames: a (history, H, W) uint8 array, or PNG/JPEG paths or bytes, oldest first."""
-        return Plan.from_response(
+        return Plan.from_http(
             self._send(
                 "POST", "/plan", self._body(dict(images=images, ego_state=ego_state, navi=navi, **options))
-            ).json()
+            )
         )
 
     def health(self) -> bool:
@@ -328,13 +351,13 @@ class AsyncPlannerClient(_Base):
         r = await self._send(
             "POST", "/plan", self._body(dict(scene=scene, ego_state=ego_state, navi=navi, **options))
         )
-        return Plan.from_response(r.json())
+        return Plan.from_http(r)
 
     async def plan_images(self, images: Any, ego_state, navi: str | int = "follow_lane", **options) -> Plan:
         r = await self._send(
             "POST", "/plan", self._body(dict(images=images, ego_state=ego_state, navi=navi, **options))
         )
-        return Plan.from_response(r.json())
+        return Plan.from_http(r)
 
     async def health(self) -> bool:
         return (await self._http.get(self.url + "/healthz")).status_code == 200

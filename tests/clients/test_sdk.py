@@ -1,9 +1,15 @@
 """The SDK against a real vadv2-serve on loopback."""
 
 import asyncio
+import email.utils
+import http.server
+import json
 import subprocess
 import sys
+import threading
+import time
 
+import httpx
 import numpy as np
 import pytest
 from vadv2_client import (
@@ -12,6 +18,7 @@ from vadv2_client import (
     OverloadedError,
     PlannerClient,
     RetryPolicy,
+    ServerError,
     ValidationError,
 )
 
@@ -89,6 +96,91 @@ def test_errors_are_specific_and_4xx_is_not_retried(live_server):
         assert exc.value.status == 422 and exc.value.field == "ego_state"
         with pytest.raises(DeadlineExceededError):
             client.plan(scene(info), EGO, deadline_ms=0.001)
+
+
+class _Scripted(http.server.BaseHTTPRequestHandler):
+    """A stand-in for a broken server or proxy (the SDK's boundary): answers every POST with the
+    class's `answer` (status, body) after `delay` seconds, and counts the attempts."""
+
+    answer, delay, attempts = (200, b""), 0.0, 0
+
+    def do_POST(self):
+        type(self).attempts += 1
+        self.rfile.read(int(self.headers["content-length"]))
+        time.sleep(self.delay)
+        status, body = self.answer
+        self.send_response(status)
+        self.send_header("content-type", "application/json")
+        self.send_header("content-length", str(len(body)))
+        self.end_headers()
+        self.wfile.write(body)
+
+    def log_message(self, *args):
+        pass
+
+
+PLAN = {
+    "request_id": "r",
+    "trajectories": [
+        {"rank": 1, "index": 0, "source": "vocabulary", "probability": 0.5,
+         "waypoints": [{"t": 0.5, "x": 1.0, "y": 0.0}]}
+    ],
+    "confidence": {"top1": 0.5, "margin": 0.1, "normalized_entropy": 0.9},
+    "decision": {"use": "learned", "threshold": 0.2, "reason": "top-1 at or above the threshold"},
+    "model": {}, "timings": {},
+}  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("answer", "message"),
+    [
+        (b"<html>proxy error</html>", "answer is not a plan"),
+        (json.dumps({"request_id": "r"}).encode(), "answer is not a plan (KeyError"),
+        (json.dumps([1, 2]).encode(), "answer is not a plan (TypeError"),
+        (json.dumps({**PLAN, "trajectories": [{**PLAN["trajectories"][0], "probability": float("nan")}]}).encode(), "NaN or Inf"),
+    ],
+)  # fmt: skip
+def test_an_answer_that_is_not_a_plan_is_a_server_error_not_retried(answer, message):
+    _Scripted.answer, _Scripted.delay = (200, json.dumps(PLAN).encode()), 0.0
+    srv = http.server.ThreadingHTTPServer(("127.0.0.1", 0), _Scripted)
+    threading.Thread(target=srv.serve_forever, daemon=True).start()
+    try:
+        with PlannerClient(f"http://127.0.0.1:{srv.server_port}", binary=False) as client:
+            assert client.plan({"map": np.zeros((1, 4), np.float32)}, EGO).request_id == "r"  # the control
+            _Scripted.answer, _Scripted.attempts = (200, answer), 0
+            with pytest.raises(ServerError, match=message.replace("(", r"\(")):
+                client.plan({"map": np.zeros((1, 4), np.float32)}, EGO)
+        assert _Scripted.attempts == 1
+    finally:
+        srv.shutdown()
+
+
+def test_a_slow_server_is_one_timeout_not_four():
+    _Scripted.answer, _Scripted.delay, _Scripted.attempts = (200, json.dumps(PLAN).encode()), 1.0, 0
+    srv = http.server.ThreadingHTTPServer(("127.0.0.1", 0), _Scripted)
+    threading.Thread(target=srv.serve_forever, daemon=True).start()
+    try:
+        url = f"http://127.0.0.1:{srv.server_port}"
+        with (
+            PlannerClient(url, timeout=0.3, binary=False) as client,
+            pytest.raises(ServerError, match="no answer .* within the 0.3 s timeout"),
+        ):
+            client.plan({"map": np.zeros((1, 4), np.float32)}, EGO)
+        assert _Scripted.attempts == 1
+    finally:
+        srv.shutdown()
+
+
+def test_retry_after_reads_seconds_and_http_dates_never_negative():
+    from vadv2_client.errors import _retry_after
+
+    def after(value):
+        return _retry_after(httpx.Response(503, headers={"retry-after": value}))
+
+    assert after("3") == 3.0 and after("-5") == 0.0 and after("soon") is None and after("nan") is None
+    in_ten = email.utils.formatdate(time.time() + 10, usegmt=True)
+    assert 8 <= after(in_ten) <= 10
+    assert after(email.utils.formatdate(time.time() - 60, usegmt=True)) == 0.0
 
 
 def test_async_client_and_retries_on_overload(tiny_model_dir):
