@@ -29,3 +29,20 @@ def test_bad_values_are_usage_errors(main, argv, message, capsys):
         main(argv)
     assert exit_.value.code == 2
     assert message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--env", "atlantis", "--policies", "vadv2"], "--env atlantis"),
+        (
+            ["--env", "highway-2lane", "--env-config", '{"lanes_count": "x"}', "--policies", "vadv2"],
+            "lanes_count",
+        ),
+        (["--policies", "deterministic"], "needs --baseline"),
+    ],
+)
+def test_closed_loop_refuses_a_bad_environment_before_any_episode(argv, message, capsys, tiny_model_dir):
+    assert eval_main(["closed-loop", "--model-dir", str(tiny_model_dir), "--episodes", "1", *argv]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0], err

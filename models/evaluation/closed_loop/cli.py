@@ -13,6 +13,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from vadv2.contract.config import VADv2Config
+from vadv2.models.data.highway import make_env
 
 from .episode import POLICIES, SEED_BASE, LoopSettings, PlannerSource, episode_job, run_episode
 from .report import GIF_VIEW, markdown, plot, write_gif
@@ -59,9 +60,24 @@ def run(args) -> int:
         from vadv2.service.settings import Settings
 
         threshold = Settings.model_fields["confidence_threshold"].default
+    if "deterministic" in policies and not args.baseline:
+        print("vadv2-eval: error: the deterministic policy needs --baseline CHECKPOINT", file=sys.stderr)
+        return 2
+    scenes = args.env.split(",")
+    for scene in dict.fromkeys(scenes):  # here, once, not as a traceback from every worker
+        try:
+            env = make_env(scene, config, args.duration, env_config)
+            env.reset(seed=0)
+            env.close()
+        except Exception as exc:  # gymnasium and highway-env raise their own kinds for a bad id or config
+            print(
+                f"vadv2-eval: error: --env {scene} with --env-config {args.env_config or '{}'}: "
+                f"{type(exc).__name__}: {str(exc)[:300]}",
+                file=sys.stderr,
+            )
+            return 2
     settings = LoopSettings(args.duration, env_config, source, args.baseline, args.threads)
     base = SEED_BASE[args.split] if args.seed is None else args.seed
-    scenes = args.env.split(",")
     seeds = [(scenes[i % len(scenes)], base + i) for i in range(args.episodes)]
     named = list(dict.fromkeys(["expert", *policies]))  # the expert is every route's reference
     runs = [(p, threshold) for p in named]
