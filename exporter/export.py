@@ -198,9 +198,8 @@ def export(
     target = root / version
     if target.exists() and any(target.iterdir()):
         raise FileExistsError(f"{target} already exists and is not empty; pick another --version")
-    target.mkdir(parents=True, exist_ok=True)
-
     inputs = parity_inputs(model, data, samples)  # images, navi, ego, candidates
+    target.mkdir(parents=True, exist_ok=True)  # after the inputs: a bad --data leaves no empty version
     _write_graphs(model, target, inputs)
     images = inputs[0]
     measured = {

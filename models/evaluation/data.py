@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import argparse
 import functools
+import sys
+from pathlib import Path
 
 from vadv2.models.data import generate
 
@@ -20,9 +22,11 @@ def _recovery(driver: str):
     def make(args: argparse.Namespace) -> tuple[generate.Collect, str | None]:
         planner_dir = None
         if driver == "vadv2":
+            from vadv2.service.engine import load_manifest
             from vadv2.service.settings import default_model_dir
 
             planner_dir = str(args.planner_dir or default_model_dir())
+            load_manifest(Path(planner_dir))  # ModelDirError here, not from every worker
         return functools.partial(collect_for_data, driver, planner_dir), planner_dir
 
     return make
@@ -32,7 +36,13 @@ DRIVERS = {"expert": generate.expert_driver, "vadv2": _recovery("vadv2"), "dart"
 
 
 def main(argv: list[str] | None = None) -> int:
-    return generate.main(argv, DRIVERS)
+    from vadv2.service.engine import ModelDirError
+
+    try:
+        return generate.main(argv, DRIVERS)
+    except ModelDirError as exc:
+        print(f"vadv2-data: error: --planner-dir: {exc}", file=sys.stderr)  # noqa: T201
+        return 2
 
 
 if __name__ == "__main__":

@@ -46,3 +46,25 @@ def test_closed_loop_refuses_a_bad_environment_before_any_episode(argv, message,
     assert eval_main(["closed-loop", "--model-dir", str(tiny_model_dir), "--episodes", "1", *argv]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and message in err[0], err
+
+
+def test_vadv2_data_refuses_a_file_as_out_and_a_bad_planner_dir(tmp_path, capsys):
+    from vadv2.evaluation.data import main as recovery_main
+
+    a_file = tmp_path / "a_file"
+    a_file.write_text("")
+    assert data_main(["--out", str(a_file), "--train-episodes", "1"]) == 2
+    assert "is a file" in capsys.readouterr().err
+    assert (
+        recovery_main(["--out", str(tmp_path / "d"), "--driver", "vadv2", "--planner-dir", str(tmp_path)])
+        == 2
+    )
+    assert "--planner-dir" in capsys.readouterr().err
+
+
+def test_a_data_folder_without_shards_is_named_and_leaves_no_empty_version(tiny_checkpoint, tmp_path, capsys):
+    (tmp_path / "manifest.json").write_text('{"x": 1}')
+    repo = tmp_path / "repo"
+    assert export_main([str(tiny_checkpoint), "--data", str(tmp_path), "--out", str(repo)]) == 2
+    assert "not a vadv2-data manifest" in capsys.readouterr().err
+    assert not repo.exists()

@@ -56,8 +56,12 @@ def load_split(data: str | Path, split: str) -> DemoSplit:
         manifest_path = folder / "manifest.json"
         if not manifest_path.exists():
             raise FileNotFoundError(f"{manifest_path} not found: run vadv2-data first")
-        manifest = json.loads(manifest_path.read_text())
-        for name in sorted(n for n, s in manifest["shards"].items() if s["split"] == split and s["path"]):
+        try:
+            shards = json.loads(manifest_path.read_text())["shards"]
+            names = sorted(n for n, s in shards.items() if s["split"] == split and s["path"])
+        except (ValueError, KeyError, TypeError, AttributeError) as exc:
+            raise ValueError(f"{manifest_path}: not a vadv2-data manifest ({type(exc).__name__}: {exc})") from None
+        for name in names:
             with np.load(folder / name, allow_pickle=False) as shard:
                 for k in arrays:
                     arrays[k].append(shard[k] + offset if k == "frame_index" else shard[k])

@@ -173,6 +173,9 @@ def main(argv: list[str] | None = None, drivers: Mapping[str, Driver] | None = N
     config = tiny_config() if args.tiny else VADv2Config()
     collect, planner_dir = drivers[args.driver](args)
     out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        print(f"vadv2-data: error: --out {out} is a file, not a folder", file=sys.stderr)  # noqa: T201
+        return 2
     out.mkdir(parents=True, exist_ok=True)
     counts = {"train": args.train_episodes, "val": args.val_episodes, "test": args.test_episodes}
     jobs = []
