@@ -9,10 +9,15 @@ A checkpoint is a `torch.save`d dict holding only tensors and plain strings/ints
     vocabulary      tensor   (N, T, 2) float32, ego frame, metres
     state_dict      dict     parameter name -> tensor
     provenance      str      JSON: data (manifest, seeds), training seed, metrics, code version
+    tensors_sha256  str      sha256 of the vocabulary and every state_dict tensor (names, dtypes,
+                             shapes, bytes): torch does not check its zip's CRCs, so a checkpoint
+                             damaged inside a tensor would otherwise load. Checkpoints written
+                             before it existed (the shipped round-5 ones) load without the check.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import pickle
 import subprocess
@@ -48,6 +53,15 @@ def code_version() -> str:
         return "unknown"
 
 
+def tensors_sha256(vocabulary: torch.Tensor, state_dict: dict[str, torch.Tensor]) -> str:
+    digest = hashlib.sha256()
+    for name, tensor in [("vocabulary", vocabulary), *sorted(state_dict.items())]:
+        digest.update(f"{name}|{tensor.dtype}|{tuple(tensor.shape)}|".encode())
+        flat = tensor.detach().cpu().contiguous().reshape(-1)  # 1-d: scalars view as bytes too
+        digest.update(flat.view(torch.uint8).numpy().tobytes())
+    return digest.hexdigest()
+
+
 def save_checkpoint(path: str | Path, model: VADv2, provenance: dict | None = None) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -59,6 +73,7 @@ def save_checkpoint(path: str | Path, model: VADv2, provenance: dict | None = No
         "state_dict": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
         "provenance": json.dumps({"code_version": code_version(), **(provenance or {})}),
     }
+    payload["tensors_sha256"] = tensors_sha256(payload["vocabulary"], payload["state_dict"])
     tmp = path.with_suffix(path.suffix + ".tmp")
     torch.save(payload, tmp)
     tmp.replace(path)  # atomic: a crash mid-save never leaves a truncated checkpoint behind
@@ -92,6 +107,15 @@ def read_checkpoint(path: str | Path) -> dict:
         raise CheckpointError(
             f"{path}: checkpoint schema version {version}, this code reads version {CHECKPOINT_SCHEMA}"
         )
+    if "tensors_sha256" in payload:
+        try:
+            intact = payload["tensors_sha256"] == tensors_sha256(payload["vocabulary"], payload["state_dict"])
+        except (KeyError, TypeError, AttributeError, RuntimeError):
+            intact = False
+        if not intact:
+            raise CheckpointError(
+                f"{path}: the weights do not match the checkpoint's checksum (corrupt or altered)"
+            )
     try:
         payload["config"] = VADv2Config.from_dict(json.loads(payload["config"]))
         payload["provenance"] = json.loads(payload.get("provenance", "{}"))
@@ -106,7 +130,7 @@ def load_checkpoint(path: str | Path) -> tuple[VADv2, dict]:
     try:
         model = VADv2(payload["config"], payload["vocabulary"])
         model.load_state_dict(payload["state_dict"])
-    except (KeyError, RuntimeError, ValueError) as exc:
+    except (KeyError, RuntimeError, ValueError, TypeError, AttributeError) as exc:  # malformed fields too
         raise CheckpointError(
             f"{path}: weights do not match the stored config ({str(exc).splitlines()[0][:160]})"
         ) from None

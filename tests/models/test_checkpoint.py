@@ -59,3 +59,28 @@ def test_wrong_files_give_clear_errors(tiny_model, tmp_path):
     torch.save(payload, path)
     with pytest.raises(CheckpointError, match="schema version"):
         load_checkpoint(path)
+
+
+def test_damaged_or_altered_weights_are_refused(tiny_model, tmp_path):
+    path = save_checkpoint(tmp_path / "m.pt", tiny_model)
+    load_checkpoint(path)  # the control: intact, it loads
+    # Bytes overwritten in the middle of the file, where the tensors lie: torch does not check its
+    # zip's CRCs, so without the checksum this loaded with one weight silently changed.
+    raw = bytearray(path.read_bytes())
+    middle = len(raw) // 2
+    raw[middle : middle + 64] = bytes(64)
+    damaged = tmp_path / "damaged.pt"
+    damaged.write_bytes(bytes(raw))
+    with pytest.raises(CheckpointError):
+        load_checkpoint(damaged)
+    payload = torch.load(path, weights_only=True)
+    name = next(iter(payload["state_dict"]))
+    payload["state_dict"][name] = payload["state_dict"][name] + 1
+    torch.save(payload, tmp_path / "altered.pt")
+    with pytest.raises(CheckpointError, match="do not match the checkpoint's checksum"):
+        load_checkpoint(tmp_path / "altered.pt")
+    # Written before the checksum existed: loads as before.
+    del payload["tensors_sha256"]
+    payload["state_dict"][name] = payload["state_dict"][name] - 1
+    torch.save(payload, tmp_path / "old.pt")
+    load_checkpoint(tmp_path / "old.pt")
