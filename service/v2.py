@@ -190,10 +190,10 @@ def _decode_inputs(req: V2InferRequest, binary: memoryview, max_elements: int) -
                 raise InputError(t.name, "needs data or parameters.binary_data_size")
             try:
                 # Read as JSON gave it first: numpy would turn the string "false" into True.
-                kind = np.asarray(t.data).dtype.kind
-                if kind not in ("b" if t.datatype == "BOOL" else "iuf"):
-                    raise ValueError(kind)
-                arr = np.asarray(t.data, dtype=dtype).reshape(t.shape)
+                parsed = np.asarray(t.data)
+                if parsed.dtype.kind not in ("b" if t.datatype == "BOOL" else "iuf"):
+                    raise ValueError(parsed.dtype.kind)
+                arr = parsed.astype(dtype).reshape(t.shape)
             except (TypeError, ValueError, OverflowError, RecursionError):
                 form = "true/false" if t.datatype == "BOOL" else "JSON numbers"
                 raise InputError(
