@@ -110,12 +110,14 @@ def parse_json(body: bytes | memoryview):
         raise InputError(None, f"body is not valid JSON ({exc})", 400, "bad_request") from None
 
 
+# The members pydantic names in an error's loc besides "list[...]", "dict[...]" and
+# "function-before[...]": the /plan forms, the B64Tensor model and the bare scalar types. Named, not
+# guessed from their case, so a client's own dict key (a group "Map") stays in the field path.
+_UNION_TAGS = frozenset({*PLAN_FORMS, "B64Tensor", "str", "int", "float", "bool"})
+
+
 def _is_union_tag(part: int | str) -> bool:
-    # pydantic puts the union member it tried into an error's loc: "list[list[float]]",
-    # "B64Tensor", "function-before[...]", "int", the /plan form's tag. Field names are snake_case.
-    return isinstance(part, str) and (
-        part in PLAN_FORMS or part in ("str", "int", "float", "bool") or not part.islower() or "[" in part
-    )
+    return isinstance(part, str) and (part in _UNION_TAGS or "[" in part)
 
 
 def validation_error(exc: ValidationError) -> InputError:

@@ -20,8 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from vadv2.contract.config import VADv2Config
 from vadv2.contract.arguments import integer_at_least, positive_number
+from vadv2.contract.config import VADv2Config
 
 log = logging.getLogger(__name__)
 
