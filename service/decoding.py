@@ -46,13 +46,61 @@ _PLAN_BODY = TypeAdapter(PlanBody)
 _worker: tuple[ModelInfo, Settings] | None = None  # set in each worker process by _init_worker
 
 
-async def read_body(request: Request, limit: int) -> bytes:
-    """The whole body, refusing (413) as soon as more than `limit` bytes have arrived."""
+class BodyBudget:
+    """The bytes of request bodies this process holds at once: read or being read, waiting for a
+    decoder or decoding. max_body_bytes bounds one body, not how many arrive together: 64
+    connections each sending 16 MB would hold 1 GB while the decode queue refuses only the ones
+    that finish. A request whose body would take the total over `limit` is refused with 503
+    (server-wide, so not the 429 of one client's excess) while it is being read, before the rest of
+    it is buffered; its Content-Length is reserved up front, a chunked body as it grows."""
+
+    def __init__(self, limit: int, refusals):
+        self.limit, self.held, self.refusals = limit, 0, refusals  # refusals: a counter (.inc())
+
+    def hold(self) -> BodyHold:
+        return BodyHold(self)
+
+
+class BodyHold:
+    """One request's share of the BodyBudget; release() gives it back (in a finally)."""
+
+    def __init__(self, budget: BodyBudget):
+        self.budget, self.bytes = budget, 0
+
+    def grow(self, size: int) -> None:
+        extra = size - self.bytes
+        if extra <= 0:
+            return
+        budget = self.budget
+        if budget.held + extra > budget.limit:
+            budget.refusals.inc()
+            raise ServiceError(
+                503,
+                "overloaded",
+                f"the server holds {budget.held} bytes of request bodies; this one would take it over "
+                f"max_buffered_body_bytes ({budget.limit})",
+                retry_after=1,
+            )
+        budget.held += extra
+        self.bytes = size
+
+    def release(self) -> None:
+        self.budget.held -= self.bytes
+        self.bytes = 0
+
+
+async def read_body(request: Request, limit: int, hold: BodyHold) -> bytes:
+    """The whole body, refusing (413) as soon as more than `limit` bytes have arrived, and (503)
+    as soon as `hold` cannot grow to what it has declared or sent."""
+    length = request.headers.get("content-length", "")
+    if length.isascii() and length.isdecimal():  # over `limit` it was refused by its headers
+        hold.grow(int(length))
     body = bytearray()
     async for chunk in request.stream():
         body += chunk
         if len(body) > limit:
             raise ServiceError(413, "payload_too_large", f"body exceeds the limit of {limit} bytes")
+        hold.grow(len(body))
     return bytes(body)
 
 

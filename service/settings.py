@@ -68,6 +68,12 @@ class Settings(BaseSettings):
         256, ge=0, le=4096, description="largest number of extra candidate trajectories per request"
     )
     max_body_bytes: int = Field(16 << 20, ge=1024, description="request body size limit")
+    # Room for the decode queue's bodies (8 x 16 MB) and as much again being read.
+    max_buffered_body_bytes: int = Field(
+        256 << 20,
+        ge=1024,
+        description="request body bytes held at once, all requests together (503 beyond)",
+    )
     # Large bodies are decoded (JSON parse, base64, PNG, validation) in worker processes: a thread
     # does not help, json.loads holds the GIL for ~300 ms on a 16 MB nested-list body.
     decode_workers: int = Field(2, ge=1, le=64, description="processes that decode large request bodies")
@@ -103,6 +109,11 @@ class Settings(BaseSettings):
             raise ValueError(
                 f"confidence_threshold={self.confidence_threshold} must lie within [threshold_min, threshold_max] = "
                 f"[{self.threshold_min}, {self.threshold_max}]"
+            )
+        if self.max_buffered_body_bytes < self.max_body_bytes:
+            raise ValueError(
+                f"max_buffered_body_bytes={self.max_buffered_body_bytes} is below max_body_bytes="
+                f"{self.max_body_bytes}: a body the size limit allows could never be read"
             )
         if not (self.model_dir / "manifest.json").is_file():
             raise ValueError(

@@ -14,7 +14,7 @@ from fastapi import Depends, Request
 from vadv2.contract.features import InputError
 
 from .batcher import Batcher, DeadlineExceeded, Overloaded, Pending
-from .decoding import ClientWatch, Decoder, read_body
+from .decoding import BodyBudget, ClientWatch, Decoder, read_body
 from .engine import Engine
 from .errors import ServiceError
 from .metrics import Metrics
@@ -31,6 +31,9 @@ class State:
         self.engine: Engine | None = None
         self.decoder: Decoder | None = None
         self.batcher: Batcher | None = None
+        self.bodies = BodyBudget(
+            settings.max_buffered_body_bytes, self.metrics.rejections.labels("body_budget")
+        )
         self.ready = False
         self.startup_seconds = 0.0
         # Running average of the time one batch occupies the worker, for Retry-After and admission.
@@ -67,8 +70,9 @@ class State:
         limit, `decoder(body, *args, info=, settings=)` run off the event loop, InputError as 4xx."""
         if not self.ready:
             raise ServiceError(503, "not_ready", "model is loading or shutting down", retry_after=1)
-        body = await read_body(request, self.settings.max_body_bytes)
+        hold = self.bodies.hold()
         try:
+            body = await read_body(request, self.settings.max_body_bytes, hold)
             if self.decoder.inline(body):  # synchronous: nothing to race a disconnect against
                 return decoder(body, *args, info=self.decoder.info, settings=self.settings)
             watch = ClientWatch(request)
@@ -78,6 +82,8 @@ class State:
                 watch.close()
         except InputError as exc:
             raise ServiceError.from_input(exc) from None
+        finally:
+            hold.release()
 
     async def run(self, request: Request, jobs: list[PlanJob], field: str) -> list[tuple[dict, float]]:
         """decode -> **admit -> submit -> wait** -> encode: the steps /plan and v2 share, so both

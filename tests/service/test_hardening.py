@@ -239,6 +239,45 @@ def test_chunked_upload_over_the_limit_is_refused_while_reading(server):
     assert httpx.get(server.url + "/readyz").status_code == 200
 
 
+def test_bodies_held_at_once_are_bounded_while_they_are_read(tiny_model_dir, info):
+    """max_body_bytes bounds one body; max_buffered_body_bytes all of them together. Two clients
+    stalled halfway through 1 MB bodies hold 2 of the 2.5 MB: a third 1 MB body is a 503 with
+    Retry-After before it is read, a small plan is still served, and a stalled client that goes
+    away gives its share back."""
+    mb = 1 << 20
+    srv = LiveServer(tiny_model_dir, max_body_bytes=mb, max_buffered_body_bytes=5 * mb // 2)
+    big = {"content": b"x" * mb, "headers": JSON, "timeout": 30}
+    stalled = []
+    try:
+        for _ in range(2):
+            s = socket.create_connection(("127.0.0.1", srv.port))
+            s.sendall(
+                b"POST /plan HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+                b"Content-Length: %d\r\n\r\n" % mb + b"x" * (mb // 2)
+            )
+            stalled.append(s)
+        time.sleep(0.5)  # both bodies are being read
+        refused = httpx.post(srv.url + "/plan", **big)
+        assert refused.status_code == 503, refused.text
+        assert refused.headers["retry-after"] == "1"
+        error = refused.json()["error"]
+        assert error["type"] == "overloaded" and "max_buffered_body_bytes" in error["message"]
+        assert httpx.post(srv.url + "/plan", json=scene(info), timeout=30).status_code == 200
+        stalled.pop().close()
+        for _ in range(50):  # the server sees the disconnect on its next read
+            answer = httpx.post(srv.url + "/plan", **big)
+            if answer.status_code != 503:
+                break
+            time.sleep(0.1)
+        assert answer.status_code == 400, answer.text  # read whole, then refused as not JSON
+        metrics = httpx.get(srv.url + "/metrics").text
+        assert 'vadv2_rejections_total{reason="body_budget"} 1.0' in metrics
+    finally:
+        for s in stalled:
+            s.close()
+        srv.stop()
+
+
 def health_while_big_bodies_decode(srv, info) -> tuple[list[float], list[float]]:
     """/healthz latencies, polled every 10 ms while four ~15 MB JSON bodies (422: M > 1024) are
     posted at once, and the four posts' own durations."""
