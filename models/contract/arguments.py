@@ -39,6 +39,13 @@ def positive_number(text: str) -> float:
     return value
 
 
+def non_negative_number(text: str) -> float:
+    value = _finite(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {value:g}")
+    return value
+
+
 def probability(text: str) -> float:
     value = _finite(text)
     if not 0 <= value <= 1:

@@ -26,6 +26,7 @@ import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
+from vadv2.contract.arguments import integer_at_least, non_negative_number, positive_number
 from vadv2.contract.config import VADv2Config, tiny_config
 from vadv2.contract.features import FeatureSpec
 
@@ -68,10 +69,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "replace the checkpoint's vocabulary by a new one drawn from this run's data)",
     )
     p.add_argument("--tiny", action="store_true", help="the tiny test configuration (CI)")
-    p.add_argument("--vocab-size", type=int, help="override N")
+    p.add_argument("--vocab-size", type=integer_at_least(1), help="override N")
     p.add_argument(
         "--train-vocab-subset",
-        type=int,
+        type=integer_at_least(0),
         help="override the vocabulary entries scored per training batch (0: all)",
     )
     p.add_argument(
@@ -79,16 +80,25 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         choices=["paper", "vad"],
         help="Eq. 2's frequency ladder: as printed in the paper, or as in the official VAD code (default: the config's)",
     )
-    p.add_argument("--epochs", type=int, default=8, help="passes over the training split (default 8)")
     p.add_argument(
-        "--max-steps", type=int, default=0, help="stop after this many optimizer steps in all (0: no limit)"
+        "--epochs", type=integer_at_least(1), default=8, help="passes over the training split (default 8)"
     )
-    p.add_argument("--batch-size", type=int, default=64, help="samples per step per process (default 64)")
-    p.add_argument("--lr", type=float, default=5e-4, help="peak AdamW learning rate (default 5e-4)")
-    p.add_argument("--weight-decay", type=float, default=0.01, help="AdamW weight decay (default 0.01)")
+    p.add_argument(
+        "--max-steps",
+        type=integer_at_least(0),
+        default=0,
+        help="stop after this many optimizer steps in all (0: no limit)",
+    )
+    p.add_argument(
+        "--batch-size", type=integer_at_least(1), default=64, help="samples per step per process (default 64)"
+    )
+    p.add_argument("--lr", type=positive_number, default=5e-4, help="peak AdamW learning rate (default 5e-4)")
+    p.add_argument(
+        "--weight-decay", type=non_negative_number, default=0.01, help="AdamW weight decay (default 0.01)"
+    )
     p.add_argument(
         "--warmup-steps",
-        type=int,
+        type=integer_at_least(0),
         default=200,
         help="linear warm-up steps before the cosine decay (default 200)",
     )
@@ -99,10 +109,18 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         help="autocast precision for the forward pass (default bf16)",
     )
     p.add_argument(
-        "--val-samples", type=int, default=2000, help="validation samples evaluated each epoch (default 2000)"
+        "--val-samples",
+        type=integer_at_least(1),
+        default=2000,
+        help="validation samples evaluated each epoch (default 2000)",
     )
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--threads", type=int, default=0, help="torch threads per process (0: cores / processes)")
+    p.add_argument("--seed", type=integer_at_least(0), default=0, help="random seed (default 0)")
+    p.add_argument(
+        "--threads",
+        type=integer_at_least(0),
+        default=0,
+        help="torch threads per process (0: cores / processes)",
+    )
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt and OUT/resume.pt")
     p.add_argument(
         "--init",
@@ -291,6 +309,18 @@ def main(argv: list[str] | None = None) -> int:
             raise UsageError(
                 f"data frames are {train.frames.shape[1:]}, the config expects "
                 f"{(config.image_height, config.image_width)} (use --tiny for data made with vadv2-data --tiny)"
+            )
+        if len(train) < args.batch_size * world:
+            # Batches are full ones only: otherwise the run takes no step and exits 0 untrained.
+            raise UsageError(
+                f"the training split has {len(train)} samples, fewer than one batch of {args.batch_size}"
+                f"{f' x {world} processes' if world > 1 else ''}: lower --batch-size or add data"
+            )
+        drawn = (init is None and not args.vocabulary) or args.vocab_method
+        if drawn and config.vocab_size > len(train):
+            raise UsageError(
+                f"cannot draw a vocabulary of {config.vocab_size} trajectories from {len(train)} training "
+                "samples: lower --vocab-size, reuse one with --vocabulary, or add data"
             )
     except (FileNotFoundError, ValueError) as exc:  # UsageError, or a data folder that is not one
         print(f"vadv2-train: error: {exc}", file=sys.stderr)  # noqa: T201

@@ -6,6 +6,7 @@ import pytest
 from vadv2.evaluation.evaluate import main as eval_main
 from vadv2.exporter.export import main as export_main
 from vadv2.models.data.generate import main as data_main
+from vadv2.models.train import main as train_main
 
 
 @pytest.mark.parametrize(
@@ -22,9 +23,19 @@ from vadv2.models.data.generate import main as data_main
         (eval_main, ["closed-loop", "--episodes", "-5"], "--episodes: expected an integer >= 1"),
         (eval_main, ["closed-loop", "--thresholds", "0.1,x"], "--thresholds: expected a number"),
         (eval_main, ["closed-loop", "--threshold", "3"], "--threshold: expected a number in [0, 1]"),
+        (train_main, ["--lr", "nan"], "--lr: expected a finite number"),
+        (train_main, ["--lr", "-1"], "--lr: expected a number > 0"),
+        (train_main, ["--weight-decay", "-0.1"], "--weight-decay: expected a number >= 0"),
+        (train_main, ["--epochs", "0"], "--epochs: expected an integer >= 1"),
+        (train_main, ["--batch-size", "0"], "--batch-size: expected an integer >= 1"),
+        (train_main, ["--max-steps", "-3"], "--max-steps: expected an integer >= 0"),
+        (train_main, ["--val-samples", "0"], "--val-samples: expected an integer >= 1"),
+        (train_main, ["--threads", "-1"], "--threads: expected an integer >= 0"),
     ],
 )
 def test_bad_values_are_usage_errors(main, argv, message, capsys):
+    """(Before, vadv2-train --epochs 0 or --max-steps -3 trained nothing and exited 0, and --lr nan
+    was torch's traceback after the labels were built.)"""
     with pytest.raises(SystemExit) as exit_:
         main(argv)
     assert exit_.value.code == 2
@@ -68,3 +79,21 @@ def test_a_data_folder_without_shards_is_named_and_leaves_no_empty_version(tiny_
     assert export_main([str(tiny_checkpoint), "--data", str(tmp_path), "--out", str(repo)]) == 2
     assert "not a vadv2-data manifest" in capsys.readouterr().err
     assert not repo.exists()
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--batch-size", "100000"], "fewer than one batch of 100000: lower --batch-size"),
+        (["--vocab-size", "100000"], "cannot draw a vocabulary of 100000 trajectories from"),
+    ],
+)
+def test_training_refuses_data_too_small_for_its_batch_or_vocabulary(
+    tiny_data, tmp_path, argv, message, capsys
+):
+    """A batch larger than the training split made a run of no steps exit 0 with an untrained
+    best.pt; a vocabulary larger than it was a traceback from the sampler."""
+    rc = train_main(["--data", str(tiny_data), "--out", str(tmp_path / "run"), "--tiny", *argv])
+    assert rc == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "run" / "best.pt").exists()
