@@ -11,7 +11,7 @@ import sys
 from pydantic import ValidationError
 
 from .logs import configure
-from .settings import Settings
+from .settings import Settings, unknown_environment
 
 log = logging.getLogger("vadv2.service")
 
@@ -99,6 +99,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"vadv2-serve: error: {where}: {first['msg']}", file=sys.stderr)  # noqa: T201
         return 2
     configure(settings.log_level, settings.log_format)
+    for line in unknown_environment():
+        log.warning(line)
     import uvicorn
 
     from .app import create_app

@@ -3,6 +3,7 @@ variables, validated at start-up."""
 
 from __future__ import annotations
 
+import difflib
 import os
 from pathlib import Path
 
@@ -124,3 +125,15 @@ class Settings(BaseSettings):
     @property
     def intra_op_threads(self) -> int:
         return self.threads or (os.cpu_count() or 1)
+
+
+def unknown_environment(environ=os.environ) -> list[str]:
+    """One line per VADV2_* variable that names no setting. pydantic-settings ignores them, so a
+    typo (VADV2_THREDS=1) would leave the default in force without a word."""
+    known = [f"VADV2_{name.upper()}" for name in Settings.model_fields]
+    lines = []
+    for key in sorted(k for k in environ if k.upper().startswith("VADV2_") and k.upper() not in known):
+        close = difflib.get_close_matches(key.upper(), known, n=1)
+        hint = f" (did you mean {close[0]}?)" if close else ""
+        lines.append(f"environment variable {key} is not a vadv2-serve setting and is ignored{hint}")
+    return lines

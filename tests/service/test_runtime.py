@@ -122,3 +122,14 @@ def test_an_unknown_execution_provider_is_refused_by_the_settings(tiny_model_dir
 
     assert main(["--model-dir", str(tiny_model_dir), "--execution-provider", "gpu"]) == 2
     assert "execution_provider" in capsys.readouterr().err
+
+
+def test_a_mistyped_setting_in_the_environment_is_named_not_ignored_silently():
+    from vadv2.service.settings import unknown_environment
+
+    lines = unknown_environment(
+        {"VADV2_THREDS": "1", "VADV2_PORT": "80", "vadv2_log_level": "x", "HOME": "/"}
+    )
+    assert lines == [
+        "environment variable VADV2_THREDS is not a vadv2-serve setting and is ignored (did you mean VADV2_THREADS?)"
+    ]
