@@ -11,22 +11,34 @@ import sys
 from pydantic import ValidationError
 
 from .logs import configure
+from .protocol import ErrorBody, ErrorEnvelope
 from .settings import Settings, unknown_environment
 
 log = logging.getLogger("vadv2.service")
 
 
-def bounded_http(header_timeout_s: float, body_timeout_s: float) -> type[asyncio.Protocol]:
-    """uvicorn's httptools protocol with read deadlines. uvicorn bounds idle keep-alive connections
-    but not the time a client takes to send a request, so a client sending its headers a byte at a
-    time holds a connection (and a file descriptor) forever. This one closes a connection whose
-    headers are not complete header_timeout_s after the connection (or the request) began, or whose
-    body is not complete body_timeout_s after its headers; a handler still reading the body sees a
-    client disconnect."""
+def bounded_http(settings: Settings) -> type[asyncio.Protocol]:
+    """uvicorn's httptools protocol with read deadlines and a header size limit. uvicorn bounds
+    idle keep-alive connections but not the time a client takes to send a request, so a client
+    sending its headers a byte at a time holds a connection (and a file descriptor) forever. This
+    one closes a connection whose headers are not complete header_timeout_s after the connection
+    (or the request) began, or whose body is not complete body_timeout_s after its headers; a
+    handler still reading the body sees a client disconnect. Nor does httptools bound the size of
+    the request line and headers (one 80 MB header line in 8 s took the server's RSS from 206 to
+    356 MB, and ten such connections would take GBs): past max_header_bytes the answer is 431 and
+    the connection is closed."""
     from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
+
+    header_timeout_s, body_timeout_s = settings.header_timeout_s, settings.body_timeout_s
+    too_large = headers_too_large(settings.max_header_bytes)
 
     class BoundedHttpToolsProtocol(HttpToolsProtocol):
         _read_timer: asyncio.TimerHandle | None = None
+        # Bytes received since the current request began while its headers are incomplete (before
+        # the first request too); a chunk that completes the headers is not counted, so a body
+        # arriving in the same read is never mistaken for headers.
+        _in_headers = True
+        _header_bytes = 0
 
         def _arm(self, seconds: float) -> None:
             self._disarm()
@@ -54,11 +66,22 @@ def bounded_http(header_timeout_s: float, body_timeout_s: float) -> type[asyncio
             self._disarm()
             super().connection_lost(exc)
 
+        def data_received(self, data: bytes) -> None:
+            super().data_received(data)
+            if self._in_headers and not self.transport.is_closing():
+                self._header_bytes += len(data)
+                if self._header_bytes > settings.max_header_bytes:
+                    log.info("refusing request headers over max_header_bytes", extra={"client": self.client})
+                    self.transport.write(too_large)
+                    self.transport.close()
+
         def on_message_begin(self) -> None:
             super().on_message_begin()
+            self._in_headers, self._header_bytes = True, 0
             self._arm(header_timeout_s)
 
         def on_headers_complete(self) -> None:
+            self._in_headers = False
             super().on_headers_complete()
             self._arm(body_timeout_s)
 
@@ -67,6 +90,27 @@ def bounded_http(header_timeout_s: float, body_timeout_s: float) -> type[asyncio
             self._disarm()
 
     return BoundedHttpToolsProtocol
+
+
+def headers_too_large(limit: int) -> bytes:
+    """The whole 431 response, in the error envelope: the app never saw the request, so it is
+    written on the connection by the protocol."""
+    body = (
+        ErrorEnvelope(
+            error=ErrorBody(
+                code=431,
+                type="headers_too_large",
+                message=f"the request line and headers exceed max_header_bytes ({limit} bytes)",
+            )
+        )
+        .model_dump_json()
+        .encode()
+    )
+    head = (
+        "HTTP/1.1 431 Request Header Fields Too Large\r\ncontent-type: application/json\r\n"
+        f"content-length: {len(body)}\r\nconnection: close\r\n\r\n"
+    )
+    return head.encode() + body
 
 
 def _drained(signum, frame) -> None:
@@ -123,7 +167,7 @@ def main(argv: list[str] | None = None) -> int:
         timeout_graceful_shutdown=30,
         log_config=None,
         timeout_keep_alive=settings.keep_alive_s,
-        http=bounded_http(settings.header_timeout_s, settings.body_timeout_s),
+        http=bounded_http(settings),
         # Nothing here reads the client address or scheme, so uvicorn's X-Forwarded-* rewriting
         # would be one more layer on every request for no use.
         proxy_headers=False,

@@ -89,6 +89,10 @@ class Settings(BaseSettings):
         le=1024,
         description="large bodies decoding or waiting to decode, beyond which new ones get 429",
     )
+    # 64 KiB: nginx's default allows 4 x 8 KiB header lines; no client of this API needs more.
+    max_header_bytes: int = Field(
+        64 << 10, ge=1024, le=16 << 20, description="request line and headers size limit (431 beyond)"
+    )
     header_timeout_s: float = Field(
         10.0, gt=0, le=600, description="time a client has to send its request headers"
     )

@@ -2,6 +2,7 @@
 answers 4xx in the envelope naming the field, the limits hold while reading, the event loop keeps
 answering while large bodies decode, departed clients are not errors, SIGTERM exits 0."""
 
+import contextlib
 import hashlib
 import json
 import os
@@ -276,6 +277,42 @@ def test_bodies_held_at_once_are_bounded_while_they_are_read(tiny_model_dir, inf
         for s in stalled:
             s.close()
         srv.stop()
+
+
+def _send_and_read(port: int, data: bytes) -> bytes:
+    sock = socket.create_connection(("127.0.0.1", port))
+    sock.settimeout(10)
+    with contextlib.suppress(BrokenPipeError, ConnectionResetError):
+        sock.sendall(data)  # the server may answer and close while we are still sending
+    try:
+        return sock.recv(4096)
+    except ConnectionResetError:
+        return b""
+    finally:
+        sock.close()
+
+
+def test_request_headers_over_the_limit_are_431_while_they_arrive(server, info):
+    """httptools buffers a request's headers whole: one 80 MB header line took the server from 206
+    to 356 MB. Past max_header_bytes (64 KiB) the answer is 431 in the envelope, RSS stays put, and a
+    body sent in the same write as small headers is not counted as headers."""
+    before = rss_mb(server.proc.pid)
+    answer = _send_and_read(server.port, b"GET /healthz HTTP/1.1\r\nHost: x\r\nX: " + b"a" * (32 << 20))
+    assert answer.startswith(b"HTTP/1.1 431"), answer[:200]
+    assert json.loads(answer.split(b"\r\n\r\n", 1)[1])["error"]["type"] == "headers_too_large"
+    many = b"".join(b"X-%d: %s\r\n" % (i, b"v" * 60) for i in range(2000))  # 2,000 headers, 140 KB
+    assert _send_and_read(server.port, b"GET /healthz HTTP/1.1\r\nHost: x\r\n" + many + b"\r\n").startswith(
+        b"HTTP/1.1 431"
+    )
+    assert rss_mb(server.proc.pid) - before < 30
+    body = json.dumps(
+        scene(info, map={"tokens": np.full((600, info["scene_groups"][0]["d_model"]), 0.5).tolist()})
+    )
+    assert len(body) > 64 << 10  # more than max_header_bytes, in one write with the headers
+    head = b"POST /plan HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: %d\r\n\r\n"
+    answer = _send_and_read(server.port, head % len(body) + body.encode())
+    assert answer.startswith(b"HTTP/1.1 422") or answer.startswith(b"HTTP/1.1 200"), answer[:200]
+    assert httpx.get(server.url + "/readyz").status_code == 200
 
 
 def health_while_big_bodies_decode(srv, info) -> tuple[list[float], list[float]]:
