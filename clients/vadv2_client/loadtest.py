@@ -18,6 +18,7 @@ import argparse
 import asyncio
 import importlib.util
 import json
+import math
 import re
 import sys
 import time
@@ -284,17 +285,41 @@ def plot(points: list[dict], mode: str, path: str) -> None:
     plt.close(fig)
 
 
+# The server's command lines share vadv2.contract.arguments; the SDK installs without the server
+# packages, so its one command line checks its few numbers here.
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
+    return value
+
+
+def _count(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
+    return value
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="vadv2-loadtest", description=__doc__.split("\n\n")[0])
     p.add_argument("--url", default="http://127.0.0.1:8000", help="service base URL (default loopback :8000)")
     p.add_argument(
         "--mode", choices=["open", "closed"], default="open", help="fixed arrival rate or fixed concurrency"
     )
-    p.add_argument("--rate", type=float, default=10.0, help="open loop: requests per second (default 10)")
-    p.add_argument("--concurrency", type=int, default=4, help="closed loop: requests in flight (default 4)")
+    p.add_argument("--rate", type=_positive, default=10.0, help="open loop: requests per second (default 10)")
+    p.add_argument(
+        "--concurrency", type=_count, default=4, help="closed loop: requests in flight (default 4)"
+    )
     p.add_argument("--sweep", help="comma-separated rates (open) or concurrencies (closed) to run in turn")
-    p.add_argument("--duration", type=float, default=20.0, help="seconds per load level (default 20)")
-    p.add_argument("--max-requests", type=int, default=100_000, help="request cap per load level")
+    p.add_argument("--duration", type=_positive, default=20.0, help="seconds per load level (default 20)")
+    p.add_argument("--max-requests", type=_count, default=100_000, help="request cap per load level")
     p.add_argument(
         "--payload",
         choices=["binary", "json", "images"],
@@ -302,7 +327,7 @@ def main(argv: list[str] | None = None) -> int:
         help="request kind (default binary)",
     )
     p.add_argument("--data", help="vadv2-data folder: image payloads from its recorded frames")
-    p.add_argument("--timeout", type=float, default=10.0, help="per-request client timeout, seconds")
+    p.add_argument("--timeout", type=_positive, default=10.0, help="per-request client timeout, seconds")
     p.add_argument("--out", help="write the JSON report here")
     p.add_argument("--plot", help="write a latency-vs-load PNG here (needs the plot extra: matplotlib)")
     p.add_argument("--allow-remote", action="store_true", help="allow a non-loopback target")
@@ -316,6 +341,15 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.client == "raw" and args.mode == "open":
         p.error("--client raw runs closed loops only (--mode closed)")
+    try:
+        level_type = _positive if args.mode == "open" else _count
+        levels = (
+            [level_type(v) for v in args.sweep.split(",")]
+            if args.sweep
+            else [args.rate if args.mode == "open" else args.concurrency]
+        )
+    except argparse.ArgumentTypeError as exc:
+        p.error(f"argument --sweep: {exc}")
     # Checked now, not when the plot is drawn: that is after the whole sweep has run.
     if args.plot and importlib.util.find_spec("matplotlib") is None:
         print(
@@ -334,11 +368,6 @@ def main(argv: list[str] | None = None) -> int:
     except (httpx.HTTPError, OSError, ValueError, KeyError) as exc:
         print(f"vadv2-loadtest: error: {exc}", file=sys.stderr)
         return 2
-    levels = (
-        [float(v) for v in args.sweep.split(",")]
-        if args.sweep
-        else [args.rate if args.mode == "open" else args.concurrency]
-    )
     points = []
     for level in levels:
         point = run_point(args, payloads, level)

@@ -114,3 +114,25 @@ def test_raw_client_runs_closed_loops_only():
     with pytest.raises(SystemExit) as exc:
         loadtest(["--client", "raw", "--mode", "open", "--duration", "1"])
     assert exc.value.code == 2
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--rate", "0"], "--rate: expected a finite number > 0"),
+        (["--rate", "nan"], "--rate: expected a finite number > 0"),
+        (["--duration", "-1"], "--duration: expected a finite number > 0"),
+        (["--timeout", "nan"], "--timeout: expected a finite number > 0"),
+        (["--concurrency", "0"], "--concurrency: expected an integer >= 1"),
+        (["--max-requests", "0"], "--max-requests: expected an integer >= 1"),
+        (["--sweep", "5,x"], "--sweep: expected a number > 0"),
+        (["--mode", "closed", "--sweep", "1,1.5"], "--sweep: expected an integer >= 1"),
+    ],
+)
+def test_bad_load_levels_are_usage_errors_before_any_request(argv, message, capsys):
+    """(Before: --rate 0 or --duration -1 ran an empty load and exited 0 with NaN percentiles,
+    --rate nan and --sweep 1,x were tracebacks after /model had been fetched.)"""
+    with pytest.raises(SystemExit) as exit_:
+        loadtest(["--url", "http://127.0.0.1:9", *argv])
+    assert exit_.value.code == 2
+    assert message in capsys.readouterr().err
