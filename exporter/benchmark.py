@@ -26,6 +26,7 @@ import torch
 from onnx import TensorProto, helper
 from torch.utils.flop_counter import FlopCounterMode
 
+from vadv2.contract.arguments import integer_at_least
 from vadv2.contract.manifest import QUANTISED_VARIANTS, Manifest, planner_key
 from vadv2.contract.sessions import PROVIDERS, ort_session
 from vadv2.models.checkpoint import load_checkpoint
@@ -106,9 +107,14 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("model_dir", help="vadv2-export output directory")
     p.add_argument("checkpoint", help="the checkpoint it was exported from (for the PyTorch eager column)")
-    p.add_argument("--threads", type=int, default=2, help="threads for every engine (default 2)")
     p.add_argument(
-        "--runs", type=int, default=30, help="timed runs per cell; the median is reported (default 30)"
+        "--threads", type=integer_at_least(1), default=2, help="threads for every engine (default 2)"
+    )
+    p.add_argument(
+        "--runs",
+        type=integer_at_least(1),
+        default=30,
+        help="timed runs per cell; the median is reported (default 30)",
     )
     p.add_argument("--json", help="also write the figures here")
     p.add_argument(

@@ -38,6 +38,7 @@ import httpx
 import numpy as np
 from vadv2_client.loadtest import make_payloads, run_closed, run_closed_raw, run_open, summarize
 
+from vadv2.contract.arguments import integer_at_least, positive_number
 from vadv2.contract.manifest import Manifest, planner_key
 from vadv2.contract.sessions import ort_session
 
@@ -80,7 +81,8 @@ LITSERVE_APP = textwrap.dedent("""
     import base64, os, sys
     from pathlib import Path
     import litserve as ls, numpy as np
-    from vadv2.contract.manifest import Manifest, planner_key
+    from vadv2.contract.arguments import integer_at_least, positive_number
+from vadv2.contract.manifest import Manifest, planner_key
     from vadv2.contract.sessions import ort_session
 
     class Planner(ls.LitAPI):
@@ -220,15 +222,17 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--model-dir", required=True)
     p.add_argument("--checkpoint", required=True)
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--threads", type=integer_at_least(1), default=2)
     p.add_argument(
         "--duration",
-        type=float,
+        type=positive_number,
         default=12.0,
         help="seconds per engine and load, over all turns (default 12)",
     )
-    p.add_argument("--turns", type=int, default=4, help="turns the load is split into (default 4)")
-    p.add_argument("--concurrency", type=int, default=8)
+    p.add_argument(
+        "--turns", type=integer_at_least(1), default=4, help="turns the load is split into (default 4)"
+    )
+    p.add_argument("--concurrency", type=integer_at_least(1), default=8)
     p.add_argument("--out", default="runs/serving.json", help="JSON figures (default runs/serving.json)")
     p.add_argument("--no-litserve", action="store_true", help="skip the LitServe peer")
     p.add_argument(
