@@ -9,10 +9,11 @@ from __future__ import annotations
 
 import hashlib
 import json
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Annotated, Any, Literal
 
 from pydantic import (
+    AfterValidator,
     BaseModel,
     BeforeValidator,
     ConfigDict,
@@ -60,8 +61,17 @@ class GraphSpec(_Strict):
     outputs: list[TensorSpec]
 
 
+def _inside(path: str) -> str:
+    # A model directory is copied, mounted and versioned as one folder: a file entry that reaches
+    # outside it (/x, ../x) would serve whatever lies there once its checksum was redone.
+    parts = PurePosixPath(path).parts
+    if not parts or PurePosixPath(path).is_absolute() or ".." in parts or "\\" in path:
+        raise ValueError(f"must be a relative path inside the model directory, got {path!r}")
+    return path
+
+
 class FileEntry(_Strict):
-    path: str
+    path: Annotated[str, AfterValidator(_inside)]
     sha256: str
     bytes: int
 

@@ -439,6 +439,7 @@ def test_sigterm_exits_0_after_draining(tiny_model_dir):
         "corrupt_graph",
         "swapped_graph",
         "wrong_checksum",
+        "outside_path",
     ],
 )
 def test_bad_model_directory_is_one_line_and_exit_2(tiny_model_dir, tmp_path, damage):
@@ -465,6 +466,10 @@ def test_bad_model_directory_is_one_line_and_exit_2(tiny_model_dir, tmp_path, da
         vocab[0, 0, 0] = np.nan
         np.save(model / "vocabulary.npy", vocab)
         manifest["files"]["vocabulary"]["sha256"] = sha256_file(model / "vocabulary.npy")
+    elif damage == "outside_path":  # a planner outside the model directory, its checksum right
+        outside = tmp_path / "elsewhere.onnx"
+        shutil.copy(model / manifest["files"]["planner"]["path"], outside)
+        manifest["files"]["planner"]["path"] = "../elsewhere.onnx"
     elif damage in ("corrupt_graph", "swapped_graph"):
         path = model / manifest["files"]["planner"]["path"]
         if damage == "corrupt_graph":
@@ -492,5 +497,6 @@ def test_bad_model_directory_is_one_line_and_exit_2(tiny_model_dir, tmp_path, da
         "nan_vocabulary": "NaN",
         "swapped_graph": "inputs",
         "wrong_checksum": "combined checksum",
+        "outside_path": "inside the model directory",
     }
     assert expected.get(damage, "") in lines[0], lines
