@@ -112,6 +112,9 @@ def read_safetensors(
     return tensors, metadata
 
 
+WIDE_MODES = ("I", "I;16", "I;16B", "I;16L", "I;16N", "F")  # Pillow's modes above 8 bits per channel
+
+
 def from_image(name: str, b64: str, height: int, width: int) -> np.ndarray:
     """A base64 PNG or JPEG frame -> (H, W) uint8 grey; refuses other formats, sizes and bombs."""
     from PIL import Image, UnidentifiedImageError
@@ -130,6 +133,13 @@ def from_image(name: str, b64: str, height: int, width: int) -> np.ndarray:
                 raise InputError(
                     name,
                     f"expected a {width}x{height} (width x height) image, got {img.size[0]}x{img.size[1]}",
+                )
+            if img.mode in WIDE_MODES:
+                # Pillow's convert("L") clips these at 255: a 16-bit frame of ordinary content
+                # came out 99.6 % white and was planned from without a word.
+                raise InputError(
+                    name,
+                    f"expected 8 bits per channel, got image mode {img.mode}: scale it to 8-bit grey first",
                 )
             return np.asarray(img.convert("L"), dtype=np.uint8)
     except Image.DecompressionBombError:

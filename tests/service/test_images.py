@@ -66,6 +66,19 @@ def test_colour_png_is_converted_to_grey():
     np.testing.assert_array_equal(out, frame())
 
 
+def test_sixteen_bit_png_is_refused_not_clipped_white():
+    """Pillow's convert("L") clips a 16-bit frame at 255 (99.6 % white for this one), so it is
+    refused naming the bit depth; an 8-bit frame with an alpha channel or a palette still decodes."""
+    wide = Image.fromarray(frame().astype(np.uint16) * 257)
+    assert wide.mode == "I;16"
+    with pytest.raises(InputError) as excinfo:
+        from_image("images.0", encoded(wide, "PNG"), H, W)
+    check(excinfo, "images.0", "expected 8 bits per channel, got image mode I;16")
+    grey = Image.fromarray(frame())
+    np.testing.assert_array_equal(from_image("f", encoded(grey.convert("LA"), "PNG"), H, W), frame())
+    np.testing.assert_array_equal(from_image("f", encoded(grey.convert("P"), "PNG"), H, W), frame())
+
+
 def test_jpeg_frame_decodes_close_to_the_original():
     pixels = frame()
     out = from_image("images[1]", encoded(Image.fromarray(pixels), "JPEG", quality=95), H, W)
