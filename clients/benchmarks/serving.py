@@ -81,8 +81,7 @@ LITSERVE_APP = textwrap.dedent("""
     import base64, os, sys
     from pathlib import Path
     import litserve as ls, numpy as np
-    from vadv2.contract.arguments import integer_at_least, positive_number
-from vadv2.contract.manifest import Manifest, planner_key
+    from vadv2.contract.manifest import Manifest, planner_key
     from vadv2.contract.sessions import ort_session
 
     class Planner(ls.LitAPI):
