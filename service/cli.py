@@ -24,21 +24,38 @@ def bounded_http(settings: Settings) -> type[asyncio.Protocol]:
     one closes a connection whose headers are not complete header_timeout_s after the connection
     (or the request) began, or whose body is not complete body_timeout_s after its headers; a
     handler still reading the body sees a client disconnect. Nor does httptools bound the size of
-    the request line and headers (one 80 MB header line in 8 s took the server's RSS from 206 to
-    356 MB, and ten such connections would take GBs): past max_header_bytes the answer is 431 and
-    the connection is closed."""
+    the request line, headers or chunked trailers, which it buffers whole (one 80 MB header line
+    in 8 s took the server's RSS from 206 to 356 MB, and ten such connections would take GBs):
+    past max_header_bytes the answer is 431 and the connection is closed."""
     from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 
     header_timeout_s, body_timeout_s = settings.header_timeout_s, settings.body_timeout_s
-    too_large = headers_too_large(settings.max_header_bytes)
+    limit = settings.max_header_bytes
+    too_large = headers_too_large(limit)
+    too_large_headers = [(b"content-type", b"application/json"), (b"connection", b"close")]
+    too_large_response = (
+        b"HTTP/1.1 431 Request Header Fields Too Large\r\n"
+        + b"".join(name + b": " + value + b"\r\n" for name, value in too_large_headers)
+        + b"content-length: %d\r\n\r\n" % len(too_large)
+        + too_large
+    )
+
+    async def too_large_app(scope, receive, send) -> None:
+        await send({"type": "http.response.start", "status": 431, "headers": too_large_headers})
+        await send({"type": "http.response.body", "body": too_large})
 
     class BoundedHttpToolsProtocol(HttpToolsProtocol):
         _read_timer: asyncio.TimerHandle | None = None
-        # Bytes received since the current request began while its headers are incomplete (before
-        # the first request too); a chunk that completes the headers is not counted, so a body
-        # arriving in the same read is never mistaken for headers.
+        # What the parser buffers itself is every byte of a request that is not body: the request
+        # line, the headers, chunk sizes and trailers. Counted per request from the first read
+        # that lies wholly after its start (how a read that also ended the request before splits
+        # is not known), so a legitimate request is never over-counted, and an endless line is cut
+        # off within max_header_bytes plus one read.
+        _framing = 0  # non-body bytes of the current request
+        _body = 0  # body bytes of the current request
+        _read_body = 0  # body bytes of the read being parsed
+        _began_in_read = False
         _in_headers = True
-        _header_bytes = 0
 
         def _arm(self, seconds: float) -> None:
             self._disarm()
@@ -67,23 +84,43 @@ def bounded_http(settings: Settings) -> type[asyncio.Protocol]:
             super().connection_lost(exc)
 
         def data_received(self, data: bytes) -> None:
+            self._read_body, self._began_in_read = 0, False
             super().data_received(data)
-            if self._in_headers and not self.transport.is_closing():
-                self._header_bytes += len(data)
-                if self._header_bytes > settings.max_header_bytes:
-                    log.info("refusing request headers over max_header_bytes", extra={"client": self.client})
-                    self.transport.write(too_large)
-                    self.transport.close()
+            if self._began_in_read or self.transport.is_closing():
+                return
+            self._framing += len(data) - self._read_body
+            # Past the headers: chunk sizes and trailers, as many bytes as the body and the limit.
+            if self._framing > limit + (0 if self._in_headers else self._body):
+                log.info("refusing a request over max_header_bytes", extra={"client": self.client})
+                # Headers of a pipelined request arriving while an earlier response is still being
+                # sent: a 431 written now would land inside that response, so just close.
+                if self.cycle is None or self.cycle.response_complete:
+                    self.transport.write(too_large_response)
+                self.transport.close()
 
         def on_message_begin(self) -> None:
             super().on_message_begin()
-            self._in_headers, self._header_bytes = True, 0
+            self._framing = self._body = 0
+            self._began_in_read = self._in_headers = True
             self._arm(header_timeout_s)
 
         def on_headers_complete(self) -> None:
             self._in_headers = False
-            super().on_headers_complete()
+            # The exact size, for headers that arrived in the read that began the request.
+            if len(self.url) + sum(len(name) + len(value) for name, value in self.headers) > limit:
+                app, self.app = self.app, too_large_app
+                try:
+                    super().on_headers_complete()
+                finally:
+                    self.app = app
+            else:
+                super().on_headers_complete()
             self._arm(body_timeout_s)
+
+        def on_body(self, body: bytes) -> None:
+            self._read_body += len(body)
+            self._body += len(body)
+            super().on_body(body)
 
         def on_message_complete(self) -> None:
             super().on_message_complete()
@@ -93,24 +130,13 @@ def bounded_http(settings: Settings) -> type[asyncio.Protocol]:
 
 
 def headers_too_large(limit: int) -> bytes:
-    """The whole 431 response, in the error envelope: the app never saw the request, so it is
-    written on the connection by the protocol."""
-    body = (
-        ErrorEnvelope(
-            error=ErrorBody(
-                code=431,
-                type="headers_too_large",
-                message=f"the request line and headers exceed max_header_bytes ({limit} bytes)",
-            )
-        )
-        .model_dump_json()
-        .encode()
+    """The 431's body, in the error envelope (the protocol answers it: the app never sees the request)."""
+    error = ErrorBody(
+        code=431,
+        type="headers_too_large",
+        message=f"the request line and headers exceed max_header_bytes ({limit} bytes)",
     )
-    head = (
-        "HTTP/1.1 431 Request Header Fields Too Large\r\ncontent-type: application/json\r\n"
-        f"content-length: {len(body)}\r\nconnection: close\r\n\r\n"
-    )
-    return head.encode() + body
+    return ErrorEnvelope(error=error).model_dump_json().encode()
 
 
 def _drained(signum, frame) -> None:
@@ -143,8 +169,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"vadv2-serve: error: {where}: {first['msg']}", file=sys.stderr)  # noqa: T201
         return 2
     configure(settings.log_level, settings.log_format)
-    for line in unknown_environment():
-        log.warning(line)
     import uvicorn
 
     from .app import create_app
@@ -157,6 +181,8 @@ def main(argv: list[str] | None = None) -> int:
     except ModelDirError as exc:
         print(f"vadv2-serve: error: {exc}", file=sys.stderr)  # noqa: T201
         return 2
+    for line in unknown_environment():  # after the model loaded: a failed start stays one line
+        log.warning(line)
     signal.signal(signal.SIGTERM, _drained)
     # log_config=None: uvicorn's own loggers go through our handler (JSON lines too).
     uvicorn.run(

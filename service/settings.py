@@ -132,12 +132,17 @@ class Settings(BaseSettings):
 
 
 def unknown_environment(environ=os.environ) -> list[str]:
-    """One line per VADV2_* variable that names no setting. pydantic-settings ignores them, so a
-    typo (VADV2_THREDS=1) would leave the default in force without a word."""
+    """One line per VADV2_* variable that looks like a mistyped setting. pydantic-settings ignores
+    unknown ones, so VADV2_THREDS=1 would leave the default in force without a word. Only close
+    matches (0.85: VADV2_THREDS, VADV2_NUM_THREADS, VADV2_MAX_BATCH) are named: the project's other
+    variables (VADV2_TEST_PORT, VADV2_FUZZ_EXAMPLES, the locustfile's VADV2_PAYLOAD) are not
+    settings and may share the server's environment."""
     known = [f"VADV2_{name.upper()}" for name in Settings.model_fields]
     lines = []
     for key in sorted(k for k in environ if k.upper().startswith("VADV2_") and k.upper() not in known):
-        close = difflib.get_close_matches(key.upper(), known, n=1)
-        hint = f" (did you mean {close[0]}?)" if close else ""
-        lines.append(f"environment variable {key} is not a vadv2-serve setting and is ignored{hint}")
+        close = difflib.get_close_matches(key.upper(), known, n=1, cutoff=0.85)
+        if close:
+            lines.append(
+                f"environment variable {key} is not a vadv2-serve setting and is ignored (did you mean {close[0]}?)"
+            )
     return lines

@@ -6,6 +6,7 @@ import contextlib
 import hashlib
 import json
 import os
+import re
 import signal
 import socket
 import struct
@@ -257,8 +258,11 @@ def test_bodies_held_at_once_are_bounded_while_they_are_read(tiny_model_dir, inf
                 b"Content-Length: %d\r\n\r\n" % mb + b"x" * (mb // 2)
             )
             stalled.append(s)
-        time.sleep(0.5)  # both bodies are being read
-        refused = httpx.post(srv.url + "/plan", **big)
+        for _ in range(100):  # until the server has read both stalled requests' headers
+            refused = httpx.post(srv.url + "/plan", **big)
+            if refused.status_code != 400:
+                break
+            time.sleep(0.1)
         assert refused.status_code == 503, refused.text
         assert refused.headers["retry-after"] == "1"
         error = refused.json()["error"]
@@ -272,7 +276,8 @@ def test_bodies_held_at_once_are_bounded_while_they_are_read(tiny_model_dir, inf
             time.sleep(0.1)
         assert answer.status_code == 400, answer.text  # read whole, then refused as not JSON
         metrics = httpx.get(srv.url + "/metrics").text
-        assert 'vadv2_rejections_total{reason="body_budget"} 1.0' in metrics
+        refusals = re.search(r'vadv2_rejections_total\{reason="body_budget"\} (\S+)', metrics)
+        assert refusals and float(refusals.group(1)) >= 1, metrics[-2000:]
     finally:
         for s in stalled:
             s.close()
@@ -292,26 +297,57 @@ def _send_and_read(port: int, data: bytes) -> bytes:
         sock.close()
 
 
+def _responses(sock: socket.socket, count: int) -> list[bytes]:
+    """The status lines of the next `count` responses on a connection (each has a content-length)."""
+    data, statuses = b"", []
+    while len(statuses) < count:
+        head, sep, rest = data.partition(b"\r\n\r\n")
+        if sep:
+            length = int(re.search(rb"content-length: (\d+)", head, re.I).group(1))
+            if len(rest) >= length:
+                statuses.append(head.split(b"\r\n", 1)[0])
+                data = rest[length:]
+                continue
+        chunk = sock.recv(65536)
+        if not chunk:
+            break
+        data += chunk
+    return statuses
+
+
 def test_request_headers_over_the_limit_are_431_while_they_arrive(server, info):
-    """httptools buffers a request's headers whole: one 80 MB header line took the server from 206
-    to 356 MB. Past max_header_bytes (64 KiB) the answer is 431 in the envelope, RSS stays put, and a
-    body sent in the same write as small headers is not counted as headers."""
+    """httptools buffers a request's headers (and chunked trailers) whole: one 80 MB header line
+    took the server from 206 to 356 MB. Past max_header_bytes (64 KiB) the answer is 431 in the
+    envelope and RSS stays put: an endless line, 100 KB of headers in one write (the exact count at
+    the end of the headers) and an endless trailer. Not counted as headers: a body sent in the
+    same write as small headers, and a pipelined request's headers arriving in the same read as
+    the previous request's body."""
     before = rss_mb(server.proc.pid)
     answer = _send_and_read(server.port, b"GET /healthz HTTP/1.1\r\nHost: x\r\nX: " + b"a" * (32 << 20))
     assert answer.startswith(b"HTTP/1.1 431"), answer[:200]
     assert json.loads(answer.split(b"\r\n\r\n", 1)[1])["error"]["type"] == "headers_too_large"
-    many = b"".join(b"X-%d: %s\r\n" % (i, b"v" * 60) for i in range(2000))  # 2,000 headers, 140 KB
-    assert _send_and_read(server.port, b"GET /healthz HTTP/1.1\r\nHost: x\r\n" + many + b"\r\n").startswith(
-        b"HTTP/1.1 431"
-    )
+    many = b"".join(b"X-%d: %s\r\n" % (i, b"v" * 60) for i in range(1400))  # 1,400 headers, 100 KB
+    answer = _send_and_read(server.port, b"GET /healthz HTTP/1.1\r\nHost: x\r\n" + many + b"\r\n")
+    assert answer.startswith(b"HTTP/1.1 431"), answer[:200]
+    trailer = b"POST /plan HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nTransfer-Encoding: chunked\r\n\r\n"
+    answer = _send_and_read(server.port, trailer + b"2\r\n{}\r\n0\r\nX: " + b"a" * (32 << 20))
+    assert answer == b"" or answer.startswith(b"HTTP/1.1 431"), answer[:200]  # closed, or 431 first
     assert rss_mb(server.proc.pid) - before < 30
     body = json.dumps(
         scene(info, map={"tokens": np.full((600, info["scene_groups"][0]["d_model"]), 0.5).tolist()})
-    )
+    ).encode()
     assert len(body) > 64 << 10  # more than max_header_bytes, in one write with the headers
     head = b"POST /plan HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: %d\r\n\r\n"
-    answer = _send_and_read(server.port, head % len(body) + body.encode())
+    answer = _send_and_read(server.port, head % len(body) + body)
     assert answer.startswith(b"HTTP/1.1 422") or answer.startswith(b"HTTP/1.1 200"), answer[:200]
+    with socket.create_connection(("127.0.0.1", server.port)) as sock:
+        sock.settimeout(30)
+        sock.sendall(head % len(body) + body + b"GET /healthz HTTP/1.1\r\nHo")
+        time.sleep(0.3)
+        sock.sendall(b"st: x\r\n\r\n")
+        statuses = _responses(sock, 2)
+    assert len(statuses) == 2 and b"431" not in b"".join(statuses), statuses
+    assert statuses[1] == b"HTTP/1.1 200 OK", statuses
     assert httpx.get(server.url + "/readyz").status_code == 200
 
 

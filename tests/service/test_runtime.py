@@ -127,9 +127,11 @@ def test_an_unknown_execution_provider_is_refused_by_the_settings(tiny_model_dir
 def test_a_mistyped_setting_in_the_environment_is_named_not_ignored_silently():
     from vadv2.service.settings import unknown_environment
 
-    lines = unknown_environment(
-        {"VADV2_THREDS": "1", "VADV2_PORT": "80", "vadv2_log_level": "x", "HOME": "/"}
-    )
-    assert lines == [
-        "environment variable VADV2_THREDS is not a vadv2-serve setting and is ignored (did you mean VADV2_THREADS?)"
+    environ = {"VADV2_THREDS": "1", "VADV2_MAX_BATCH": "8", "VADV2_PORT": "80", "vadv2_log_level": "x"}
+    # The project's own non-setting variables share the environment and are not named.
+    environ |= {"VADV2_TEST_PORT": "1", "VADV2_FUZZ_EXAMPLES": "1000", "VADV2_PAYLOAD": "json", "HOME": "/"}
+    ignored = "is not a vadv2-serve setting and is ignored"
+    assert unknown_environment(environ) == [
+        f"environment variable VADV2_MAX_BATCH {ignored} (did you mean VADV2_MAX_BATCH_SIZE?)",
+        f"environment variable VADV2_THREDS {ignored} (did you mean VADV2_THREADS?)",
     ]
