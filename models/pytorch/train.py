@@ -26,7 +26,7 @@ import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
-from vadv2.contract.arguments import integer_at_least, non_negative_number, positive_number
+from vadv2.contract.arguments import integer_at_least, non_negative_number
 from vadv2.contract.config import VADv2Config, tiny_config
 from vadv2.contract.features import FeatureSpec
 
@@ -92,7 +92,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument(
         "--batch-size", type=integer_at_least(1), default=64, help="samples per step per process (default 64)"
     )
-    p.add_argument("--lr", type=positive_number, default=5e-4, help="peak AdamW learning rate (default 5e-4)")
+    p.add_argument(
+        "--lr", type=non_negative_number, default=5e-4, help="peak AdamW learning rate (default 5e-4)"
+    )
     p.add_argument(
         "--weight-decay", type=non_negative_number, default=0.01, help="AdamW weight decay (default 0.01)"
     )

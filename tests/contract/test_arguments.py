@@ -24,7 +24,7 @@ from vadv2.models.train import main as train_main
         (eval_main, ["closed-loop", "--thresholds", "0.1,x"], "--thresholds: expected a number"),
         (eval_main, ["closed-loop", "--threshold", "3"], "--threshold: expected a number in [0, 1]"),
         (train_main, ["--lr", "nan"], "--lr: expected a finite number"),
-        (train_main, ["--lr", "-1"], "--lr: expected a number > 0"),
+        (train_main, ["--lr", "-1"], "--lr: expected a number >= 0"),
         (train_main, ["--weight-decay", "-0.1"], "--weight-decay: expected a number >= 0"),
         (train_main, ["--epochs", "0"], "--epochs: expected an integer >= 1"),
         (train_main, ["--batch-size", "0"], "--batch-size: expected an integer >= 1"),
