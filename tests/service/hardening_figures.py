@@ -2,8 +2,9 @@
 
     python -m tests.service.hardening_figures MODEL_DIR
 
-Prints the server's RSS growth while a 400 MB chunked upload is refused, /healthz latency while
-four ~15 MB JSON bodies decode, and the exit status after SIGTERM."""
+Prints the server's RSS growth while a 400 MB chunked upload is refused, while 40 clients each hold
+15 MB of an unfinished 16 MB body, and while a 32 MB header line is refused; /healthz latency
+while four ~15 MB JSON bodies decode; and the exit status after SIGTERM."""
 
 from __future__ import annotations
 
@@ -47,6 +48,47 @@ def chunked_upload(server: LiveServer, megabytes: int = 400) -> str:
     return f"chunked {megabytes} MB: sent {sent >> 20} MB, answer {answer[:12]!r}, RSS {before:.0f} -> peak {peak:.0f} MB"
 
 
+def stalled_bodies(server: LiveServer, clients: int = 40) -> str:
+    """Many clients each stop 1 MB short of a 16 MB body: max_buffered_body_bytes bounds them all."""
+    pid = server.proc.pid
+    before = rss_mb(pid)
+    head = b"POST /plan HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: %d\r\n\r\n"
+    socks = []
+    for _ in range(clients):
+        sock = socket.create_connection(("127.0.0.1", server.port))
+        sock.sendall(head % (16 << 20) + b"x" * (15 << 20))
+        socks.append(sock)
+    time.sleep(2)
+    held = rss_mb(pid)
+    metrics = httpx.get(server.url + "/metrics").text
+    refused = next((line.split()[-1] for line in metrics.splitlines() if 'reason="body_budget"' in line
+                    and line.startswith("vadv2_rejections_total")), "0")  # fmt: skip
+    for sock in socks:
+        sock.close()
+    return f"{clients} clients holding 15 MB of 16 MB bodies: RSS {before:.0f} -> {held:.0f} MB, {refused} refused up front"
+
+
+def header_line(server: LiveServer, megabytes: int = 32) -> str:
+    pid = server.proc.pid
+    before = rss_mb(pid)
+    sock = socket.create_connection(("127.0.0.1", server.port))
+    chunk, sent = b"a" * (1 << 20), 0
+    try:
+        sock.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\nX: ")
+        while sent < megabytes << 20:
+            sock.sendall(chunk)
+            sent += len(chunk)
+    except OSError:  # the server closed the connection after its 431
+        pass
+    sock.settimeout(5)
+    try:
+        answer = sock.recv(200)
+    except OSError:
+        answer = b""
+    sock.close()
+    return f"header line of {megabytes} MB: sent {sent >> 20} MB, answer {answer[:12]!r}, RSS {before:.0f} -> {rss_mb(pid):.0f} MB"
+
+
 def health_under_large_bodies(server: LiveServer, info: dict, bodies: int = 4) -> str:
     d = info["scene_groups"][0]["d_model"]
     big = json.dumps(
@@ -80,6 +122,8 @@ def main(model_dir: str) -> None:
     server = LiveServer(model_dir)
     info = httpx.get(server.url + "/model").json()
     print(chunked_upload(server))
+    print(header_line(server))
+    print(stalled_bodies(server))
     print(health_under_large_bodies(server, info))
     server.proc.send_signal(signal.SIGTERM)
     server.proc.communicate(timeout=60)
