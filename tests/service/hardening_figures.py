@@ -22,30 +22,48 @@ from tests.conftest import LiveServer
 from tests.service.test_hardening import rss_mb, scene
 
 
-def chunked_upload(server: LiveServer, megabytes: int = 400) -> str:
-    """Streams a chunked body far over the limit; the server must refuse it while reading."""
+def stream_until_refused(
+    server: LiveServer, head: bytes, piece: bytes, megabytes: int
+) -> tuple[int, bytes, float, float]:
+    """Sends `head`, then 1 MB `piece`s until `megabytes` have gone or the server closes: (MB sent,
+    the start of its answer, RSS before, peak RSS)."""
     pid = server.proc.pid
     before = peak = rss_mb(pid)
     sock = socket.create_connection(("127.0.0.1", server.port))
-    sock.sendall(
-        b"POST /plan HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nTransfer-Encoding: chunked\r\n\r\n"
-    )
-    chunk, sent = b"x" * (1 << 20), 0
+    sent = 0
     try:
-        while sent < megabytes << 20:
-            sock.sendall(b"%x\r\n" % len(chunk) + chunk + b"\r\n")
-            sent += len(chunk)
-            if sent % (16 << 20) == 0:
+        sock.sendall(head)
+        while sent < megabytes:
+            sock.sendall(piece)
+            sent += 1
+            if sent % 16 == 0:
                 peak = max(peak, rss_mb(pid))
-    except OSError:  # the server closed the connection after its 413
+    except OSError:  # the server closed the connection after refusing
         pass
     sock.settimeout(5)
     try:
         answer = sock.recv(200)
     except OSError:
         answer = b""
-    peak = max(peak, rss_mb(pid))
-    return f"chunked {megabytes} MB: sent {sent >> 20} MB, answer {answer[:12]!r}, RSS {before:.0f} -> peak {peak:.0f} MB"
+    sock.close()
+    return sent, answer[:12], before, max(peak, rss_mb(pid))
+
+
+def chunked_upload(server: LiveServer, megabytes: int = 400) -> str:
+    """Streams a chunked body far over the limit; the server must refuse it while reading."""
+    head = b"POST /plan HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nTransfer-Encoding: chunked\r\n\r\n"
+    sent, answer, before, peak = stream_until_refused(
+        server, head, b"%x\r\n" % (1 << 20) + b"x" * (1 << 20) + b"\r\n", megabytes
+    )
+    return (
+        f"chunked {megabytes} MB: sent {sent} MB, answer {answer!r}, RSS {before:.0f} -> peak {peak:.0f} MB"
+    )
+
+
+def header_line(server: LiveServer, megabytes: int = 32) -> str:
+    head = b"GET /healthz HTTP/1.1\r\nHost: x\r\nX: "
+    sent, answer, before, peak = stream_until_refused(server, head, b"a" * (1 << 20), megabytes)
+    return f"header line of {megabytes} MB: sent {sent} MB, answer {answer!r}, RSS {before:.0f} -> peak {peak:.0f} MB"
 
 
 def stalled_bodies(server: LiveServer, clients: int = 40) -> str:
@@ -66,27 +84,6 @@ def stalled_bodies(server: LiveServer, clients: int = 40) -> str:
     for sock in socks:
         sock.close()
     return f"{clients} clients holding 15 MB of 16 MB bodies: RSS {before:.0f} -> {held:.0f} MB, {refused} refused up front"
-
-
-def header_line(server: LiveServer, megabytes: int = 32) -> str:
-    pid = server.proc.pid
-    before = rss_mb(pid)
-    sock = socket.create_connection(("127.0.0.1", server.port))
-    chunk, sent = b"a" * (1 << 20), 0
-    try:
-        sock.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\nX: ")
-        while sent < megabytes << 20:
-            sock.sendall(chunk)
-            sent += len(chunk)
-    except OSError:  # the server closed the connection after its 431
-        pass
-    sock.settimeout(5)
-    try:
-        answer = sock.recv(200)
-    except OSError:
-        answer = b""
-    sock.close()
-    return f"header line of {megabytes} MB: sent {sent >> 20} MB, answer {answer[:12]!r}, RSS {before:.0f} -> {rss_mb(pid):.0f} MB"
 
 
 def health_under_large_bodies(server: LiveServer, info: dict, bodies: int = 4) -> str:
