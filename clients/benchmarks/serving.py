@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import importlib.util
 import json
 import os
 import signal
@@ -248,6 +249,9 @@ def main() -> int:
         "streams, which leaves the client library's own cost out (default httpx)",
     )
     args = p.parse_args()
+    if not args.no_litserve and importlib.util.find_spec("litserve") is None:
+        # Checked now: the peer would otherwise fail in its own process, seen only as an exit code.
+        p.error('the LitServe peer needs litserve: pip install -e ".[benchmark]", or pass --no-litserve')
     key = planner_key(args.planner_variant)
     if key not in Manifest.load(Path(args.model_dir)).files:
         p.error(f"{args.model_dir} has no {args.planner_variant} planner (its manifest lists none)")

@@ -329,7 +329,8 @@ def main(argv: list[str] | None = None) -> int:
     from vadv2.models.data.highway import SCENES
 
     cl = sub.add_parser(
-        "closed-loop", help="drive highway-env with the planner in the loop (see models/closed_loop/)"
+        "closed-loop",
+        help="drive highway-env with the planner in the loop (see models/evaluation/closed_loop/)",
     )
     src = cl.add_mutually_exclusive_group()
     src.add_argument("--url", help="a running vadv2-serve, called through the SDK")
