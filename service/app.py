@@ -26,6 +26,7 @@ from .docs import add_docs
 from .engine import Engine
 from .errors import ServiceError, error_response
 from .protocol import (
+    REQUEST_ID_MAX,
     ErrorEnvelope,
     PlanBody,
     PlanRequest,
@@ -167,13 +168,23 @@ def _document_bodies(app: FastAPI, state: State) -> None:
     app.openapi = openapi
 
 
+def header_request_id(request: Request) -> str | None:
+    """The client's X-Request-ID for an error answer and the log, within the bound the body's
+    request_id has (REQUEST_ID_MAX printable ASCII characters); a longer or stranger one is left
+    out, not echoed (a 60 KB header came back in every error envelope)."""
+    value = request.headers.get("x-request-id")
+    if value and len(value) <= REQUEST_ID_MAX and value.isascii() and value.isprintable():
+        return value
+    return None
+
+
 def install_error_handlers(app: FastAPI) -> None:
     """Every error in the one envelope; the disconnect handler counts and logs at info."""
 
     @app.exception_handler(ServiceError)
     async def _service_error(request: Request, exc: ServiceError):
         return error_response(
-            exc.status, exc.type, exc.message, exc.field, request.headers.get("x-request-id"), exc.retry_after
+            exc.status, exc.type, exc.message, exc.field, header_request_id(request), exc.retry_after
         )
 
     @app.exception_handler(RequestValidationError)
@@ -185,7 +196,7 @@ def install_error_handlers(app: FastAPI) -> None:
             "validation_error",
             f"{loc}: {first['msg']}",
             loc or None,
-            request.headers.get("x-request-id"),
+            header_request_id(request),
         )
 
     @app.exception_handler(StarletteHTTPException)
@@ -197,7 +208,7 @@ def install_error_handlers(app: FastAPI) -> None:
             type_,
             f"{request.method} {request.url.path}: {exc.detail}",
             None,
-            request.headers.get("x-request-id"),
+            header_request_id(request),
         )
         response.headers.update(exc.headers or {})  # Allow, for a 405
         return response
@@ -212,14 +223,14 @@ def install_error_handlers(app: FastAPI) -> None:
         ).inc()
         log.info(
             "client disconnected",
-            extra={"request_id": request.headers.get("x-request-id"), "path": request.url.path},
+            extra={"request_id": header_request_id(request), "path": request.url.path},
         )
         return Response(status_code=CLIENT_GONE)
 
     @app.exception_handler(Exception)
     async def _internal_error(request: Request, exc: Exception):
         # The id joins the client's error to the traceback in our log.
-        request_id = request.headers.get("x-request-id") or uuid.uuid4().hex
+        request_id = header_request_id(request) or uuid.uuid4().hex
         log.exception("internal error", extra={"request_id": request_id, "path": request.url.path})
         return error_response(
             500, "internal_error", "internal error; the traceback is in the server log", None, request_id

@@ -23,6 +23,7 @@ from vadv2.contract.manifest import Parity, TensorSpec
 MAX_TOKENS_PER_GROUP = 1024
 MAX_INPUT_ABS = 1e4  # scene tokens and ego state: layer-normalised features and SI units, far below this
 MAX_COORD_M = 1000.0  # candidate trajectory coordinates
+REQUEST_ID_MAX = 128  # characters, the body's request_id and the X-Request-ID header alike
 
 # Strict: a JSON number (int or float), never a bool or a numeric string; an integer literal too
 # large for a float is refused as "not a valid number" instead of overflowing later.
@@ -84,7 +85,7 @@ class PlanOptions(Request):
         description="give up (504) if not answered within this many ms of arrival",
     )
     request_id: str | None = Field(
-        None, max_length=128, description="echoed in the response and logs; generated when absent"
+        None, max_length=REQUEST_ID_MAX, description="echoed in the response and logs; generated when absent"
     )
 
 

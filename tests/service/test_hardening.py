@@ -536,3 +536,17 @@ def test_bad_model_directory_is_one_line_and_exit_2(tiny_model_dir, tmp_path, da
         "outside_path": "inside the model directory",
     }
     assert expected.get(damage, "") in lines[0], lines
+
+
+def test_an_x_request_id_beyond_the_body_fields_bound_is_not_echoed(server):
+    """The body's request_id is bounded at 128 characters; the header was echoed whole into every
+    error envelope (60 KB of it). Within the bound it is still echoed."""
+
+    def echoed(value: str):
+        r = httpx.post(server.url + "/plan", content=b"{}", headers={**JSON, "x-request-id": value})
+        assert r.status_code == 422
+        return r.json()["error"]["request_id"]
+
+    assert echoed("trace-42") == "trace-42"
+    assert echoed("a" * 128) == "a" * 128
+    assert echoed("a" * 60_000) is None
