@@ -291,7 +291,7 @@ class V2RequestedOutput(BaseModel):
 
 class V2InferRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    id: str | None = None
+    id: str | None = Field(None, max_length=REQUEST_ID_MAX, description="echoed in the response")
     parameters: dict[str, Any] | None = None
     inputs: list[V2Tensor]
     outputs: list[V2RequestedOutput] | None = None

@@ -136,6 +136,9 @@ def catalogue(info):
         ("b64 tensor without dtype", "/plan", json.dumps(scene(info, map={"tokens": {"b64": "", "shape": [0]}})).encode(), JSON, "scene.map.tokens.dtype"),
         ("ego_state with a string", "/plan", json.dumps({**scene(info), "ego_state": [1, 2, "x", 4, 5]}).encode(), JSON, "ego_state.2"),
         ("gzip body", "/plan", json.dumps(scene(info)).encode(), {**JSON, "Content-Encoding": "gzip"}, "Content-Encoding"),
+        # 15. session 10: a v2 id is bounded as the /plan request_id is (it was echoed whatever its size)
+        ("v2 id of 10,000 characters", V2, json.dumps({**v2_body(info), "id": "i" * 10_000}).encode(), JSON, "id"),
+        ("request_id of 10,000 characters", "/plan", json.dumps({**scene(info), "request_id": "i" * 10_000}).encode(), JSON, "request_id"),
         # 13. safetensors refuses what JSON refuses
         ("safetensors unknown tensor", "/plan", safetensors_body({**st_ok, "bogus": {"dtype": "F32", "shape": [1], "data_offsets": [24, 28]}}, b"\0" * 28), ST, "bogus"),
         ("safetensors overlapping offsets", "/plan", safetensors_body({**st_ok, "ego_state": {"dtype": "F32", "shape": [5], "data_offsets": [0, 20]}}, b"\0" * 24), ST, "body"),
