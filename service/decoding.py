@@ -273,13 +273,21 @@ class Decoder:
             )
         self.pending += 1
         try:
-            return await asyncio.wrap_future(self.pool.submit(_in_worker, fn, (body, *args)))
-        except BrokenProcessPool:
-            # A worker died (killed for memory, say): every decode in flight fails; start afresh.
-            log.error("a decode worker died; restarting the decode pool")
-            self.pool.shutdown(wait=False, cancel_futures=True)
-            self.pool = self._start()
-            raise
+            # A worker that dies (killed for memory, say) breaks the pool and every decode in it:
+            # the first request to see that restarts the pool, and each one tries once more on the
+            # new pool (it was a 500 with two tracebacks). Twice broken is a 503.
+            for _ in range(2):
+                pool = self.pool
+                try:
+                    return await asyncio.wrap_future(pool.submit(_in_worker, fn, (body, *args)))
+                except BrokenProcessPool:
+                    if pool is self.pool:  # not restarted yet by another request
+                        log.error("a decode worker died; restarting the decode pool")
+                        pool.shutdown(wait=False, cancel_futures=True)
+                        self.pool = self._start()
+            raise ServiceError(
+                503, "unavailable", "the decode workers died twice while decoding this body", retry_after=1
+            )
         finally:
             self.pending -= 1
 

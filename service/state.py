@@ -36,26 +36,10 @@ class State:
         )
         self.ready = False
         self.startup_seconds = 0.0
-        # Running average of the time one batch occupies the worker, for Retry-After and admission.
-        # Back-to-back batches are timed end to end, so the HTTP work that shares the cores with
-        # inference under load is counted (timing the graph alone underestimated by ~20 %).
-        self.batch_seconds = 0.05
-        self._last_batch_end = 0.0
-
-    def drain_estimate_s(self) -> float:
-        """Seconds until the current queue has drained: what a refused client should wait."""
-        batches = self.batcher.depth() / self.settings.max_batch_size if self.batcher else 1
-        return batches * self.batch_seconds
 
     def on_batch(self, batch: list[Pending], started: float) -> None:
         m = self.metrics
         m.batch_size.observe(len(batch))
-        end = time.monotonic()
-        busy = started - self._last_batch_end < 0.005  # the worker went straight from one batch to this
-        self.batch_seconds = 0.9 * self.batch_seconds + 0.1 * (
-            end - (self._last_batch_end if busy else started)
-        )
-        self._last_batch_end = end
         job = batch[0].job
         m.inference.labels("planner").observe(job.timings.get("planner_ms", 0.0) / 1000.0)
         if any(p.job.images is not None for p in batch):
@@ -90,11 +74,11 @@ class State:
         refuse alike. Admission refuses now (429) what would expire in the queue; a full queue is
         429 with none of the jobs left queued; a missed deadline 504; non-finite scores 422 on `field`.
         Returns (row, started) per job."""
-        wait, deadline = self.drain_estimate_s(), min(j.deadline for j in jobs)
+        wait, deadline = self.batcher.finish_estimate_s(), min(j.deadline for j in jobs)
         # 1.2: margin for the estimate's own error; a refused request costs a retry, a late one a 504.
         if (
             self.batcher.depth()
-            and time.monotonic() + 1.2 * (wait + len(jobs) * self.batch_seconds) > deadline
+            and time.monotonic() + 1.2 * self.batcher.finish_estimate_s(len(jobs)) > deadline
         ):
             self.metrics.rejections.labels("would_miss_deadline").inc()
             raise ServiceError(

@@ -124,6 +124,23 @@ def test_expired_jobs_are_returned_apart_and_not_batched(make):
     assert not any(p.future.done() for p in expired)  # answering them (504) is the caller's job
 
 
+def test_jobs_that_cannot_be_computed_in_their_batch_expire_now(make):
+    """Rows taking 0.5 s: in a batch of three (1.5 s) the jobs 0.3 and 1.2 s from their deadlines
+    are answered 504 at once, not after the work (with batching on, such jobs were run and then
+    504'd up to 1 s late). The latest deadline always runs, even when the estimate says it is
+    late, and so does a batch of one: an estimate too long must not expire every job."""
+    q = queued(make("short", deadline=10.3), make("ok", deadline=11.6), make("mid", deadline=11.2))
+    batch, expired = collect(q, deque(), max_size=8, max_delay_s=0.0, now=Clock(t=10.0), run_s=0.5)
+    assert ids(batch) == ["ok"] and ids(expired) == ["short", "mid"]
+    q = queued(make("a", deadline=10.1), make("b", deadline=10.2))
+    batch, expired = collect(q, deque(), max_size=8, max_delay_s=0.0, now=Clock(t=10.0), run_s=0.5)
+    assert ids(batch) == ["b"] and ids(expired) == ["a"]
+    batch, expired = collect(
+        queued(make("alone", deadline=10.1)), deque(), 8, 0.0, now=Clock(t=10.0), run_s=0.5
+    )
+    assert ids(batch) == ["alone"] and expired == []
+
+
 def test_only_expired_jobs_give_an_empty_batch_with_the_expired(make):
     q = queued(make("late", deadline=5.0))
     batch, expired = collect(q, deque(), max_size=4, max_delay_s=0.0, now=Clock(t=10.0), block_s=0.01)

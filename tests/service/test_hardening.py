@@ -15,6 +15,7 @@ import sys
 import threading
 import time
 import zlib
+from pathlib import Path
 
 import httpx
 import numpy as np
@@ -553,3 +554,31 @@ def test_an_x_request_id_beyond_the_body_fields_bound_is_not_echoed(server):
     assert echoed("trace-42") == "trace-42"
     assert echoed("a" * 128) == "a" * 128
     assert echoed("a" * 60_000) is None
+
+
+def test_a_decode_worker_killed_under_load_costs_no_request(tiny_model_dir, info):
+    """A dead decode worker breaks the whole pool: that was a 500 with two tracebacks. Now the pool
+    restarts once and the request decodes on the new one."""
+    srv = LiveServer(tiny_model_dir, max_batch_size=1)
+    try:
+        d = info["scene_groups"][0]["d_model"]
+        big = json.dumps(scene(info, map={"tokens": np.full((1000, d), 0.25).tolist()})).encode()
+        assert len(big) > 128 << 10  # decoded in a worker
+        first = httpx.post(srv.url + "/plan", content=big, headers=JSON, timeout=60).status_code
+        children = subprocess.run(["pgrep", "-P", str(srv.proc.pid)], capture_output=True, text=True)
+        workers = [
+            int(pid)
+            for pid in children.stdout.split()
+            if "resource_tracker" not in Path(f"/proc/{pid}/cmdline").read_text()
+        ]
+        assert len(workers) == 2, workers  # decode_workers
+        os.kill(workers[0], signal.SIGKILL)
+        time.sleep(0.5)  # the pool sees its worker gone
+        answers = [
+            httpx.post(srv.url + "/plan", content=big, headers=JSON, timeout=60).status_code for _ in range(3)
+        ]
+        assert answers == [first] * 3, (first, answers)
+    finally:
+        log = srv.stop()
+    assert "Traceback" not in log and "internal error" not in log, log[-3000:]
+    assert log.count("restarting the decode pool") == 1
