@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import shutil
 import sys
 import time
 import warnings
@@ -199,8 +200,22 @@ def export(
     if target.exists() and any(target.iterdir()):
         raise FileExistsError(f"{target} already exists and is not empty; pick another --version")
     inputs = parity_inputs(model, data, samples)  # images, navi, ego, candidates
+    if len(inputs[0]) < samples:
+        log.warning(
+            "parity on %d samples, not the %d asked for: the data's val split holds no more",
+            len(inputs[0]),
+            samples,
+        )
+    created = not target.exists()
     target.mkdir(parents=True, exist_ok=True)  # after the inputs: a bad --data leaves no empty version
-    _write_graphs(model, target, inputs)
+    try:
+        _write_graphs(model, target, inputs)
+    except Exception:
+        # A refused model (the deterministic baseline, say) leaves no version behind, so the next
+        # export does not skip a number.
+        if created:
+            shutil.rmtree(target, ignore_errors=True)
+        raise
     images = inputs[0]
     measured = {
         "source": "validation samples" if data else "seeded random scenes",

@@ -141,6 +141,19 @@ def tiny_run(tiny_data, tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
+def tiny_baseline(tiny_data, tiny_run, tmp_path_factory):
+    """The deterministic baseline beside the tiny VADv2 (its vocabulary, a few steps): the
+    closed-loop and open-loop tools refuse a probabilistic checkpoint in that role."""
+    from vadv2.models.train import main as train
+
+    out = tmp_path_factory.mktemp("det")
+    argv = ["--data", str(tiny_data), "--out", str(out), "--planner", "deterministic", "--tiny"]
+    argv += ["--vocabulary", str(tiny_run / "vocabulary.npy"), "--epochs", "1", "--batch-size", "16"]
+    assert train([*argv, "--max-steps", "4", "--val-samples", "16"]) == 0
+    return out / "best.pt"
+
+
+@pytest.fixture(scope="session")
 def tiny_checkpoint(tiny_run):
     return tiny_run / "best.pt"
 

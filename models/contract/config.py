@@ -116,6 +116,10 @@ class VADv2Config:
             value = getattr(self, name)
             if not _is_int(value) or value < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        if self.vocab_size < 2:
+            # One entry is no distribution, and its planning-token standardisation (a std over the
+            # entries) is NaN: training on it raised deep in the loss.
+            raise ValueError(f"vocab_size must be at least 2, got {self.vocab_size}")
         if not _is_int(self.train_vocab_subset) or self.train_vocab_subset < 0:
             raise ValueError(f"train_vocab_subset must be an integer >= 0, got {self.train_vocab_subset!r}")
         for name in ("dt", "image_scale"):

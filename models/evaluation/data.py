@@ -22,11 +22,25 @@ def _recovery(driver: str):
     def make(args: argparse.Namespace) -> tuple[generate.Collect, str | None]:
         planner_dir = None
         if driver == "vadv2":
-            from vadv2.service.engine import load_manifest
+            from vadv2.contract.config import VADv2Config, tiny_config
+            from vadv2.service.engine import ModelDirError, load_manifest
             from vadv2.service.settings import default_model_dir
 
             planner_dir = str(args.planner_dir or default_model_dir())
-            load_manifest(Path(planner_dir))  # ModelDirError here, not from every worker
+            served = load_manifest(
+                Path(planner_dir)
+            ).manifest.config  # ModelDirError here, not from every worker
+            config = tiny_config() if args.tiny else VADv2Config()
+            if (served.image_history, served.image_height, served.image_width) != (
+                config.image_history,
+                config.image_height,
+                config.image_width,
+            ):
+                raise ModelDirError(
+                    f"{planner_dir} sees {served.image_history} x {served.image_height}x{served.image_width} frames, "
+                    f"this data is {config.image_history} x {config.image_height}x{config.image_width}"
+                    f"{' (--tiny)' if args.tiny else ''}: export a model of the same sensor"
+                )
         return functools.partial(collect_for_data, driver, planner_dir), planner_dir
 
     return make

@@ -82,6 +82,18 @@ def all_logits(model: VADv2, split: DemoSplit, batch_size: int = 64) -> torch.Te
     return torch.cat(out)
 
 
+def check_fits(model: VADv2, split: DemoSplit, what: str) -> None:
+    """A checkpoint and a data folder of different sensor sizes (a --tiny one and a full one) are
+    a usage error, as vadv2-train says, not a traceback from the feature builder."""
+    config = model.config
+    if split.frames.shape[1:] != (config.image_height, config.image_width):
+        raise ValueError(
+            f"{what} expects {config.image_height}x{config.image_width} frames, the data holds "
+            f"{split.frames.shape[1]}x{split.frames.shape[2]} (data made with vadv2-data --tiny goes "
+            "with --tiny models)"
+        )
+
+
 OBJECTIVE_TEXT = {"nll": "NLL of the best-matching entry", "top1_ece": "top-1 ECE (10 bins)"}
 
 
@@ -94,6 +106,7 @@ def calibrate(args) -> int:
     try:
         model, provenance = load_checkpoint(args.checkpoint)
         val, test = load_split(args.data, "val"), load_split(args.data, "test")
+        check_fits(model, val, args.checkpoint)
     except (CheckpointError, FileNotFoundError, ValueError) as exc:
         print(f"vadv2-eval: error: {exc}", file=sys.stderr)  # noqa: T201
         return 2
@@ -174,6 +187,7 @@ def reliability_diagram(path: Path, before: dict, after: dict, temperature: floa
     )
     ax.legend(fontsize=8, loc="upper left")
     fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
     plt.close(fig)
 
@@ -239,6 +253,7 @@ def draw_scene(
     ax.set(xlim=extent[:2], ylim=extent[2:], xlabel="x forward (m)", ylabel="y left (m)", title=title)
     ax.legend(loc="upper right", fontsize=7, ncol=3)
     fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
     plt.close(fig)
 
@@ -249,6 +264,12 @@ def open_loop(args) -> int:
         models = {"vadv2": load_checkpoint(args.checkpoint)[0]}
         if args.baseline:
             models["deterministic"] = load_checkpoint(args.baseline)[0]
+            if models["deterministic"].config.planner != "deterministic":
+                raise ValueError(
+                    f"--baseline {args.baseline} is a {models['deterministic'].config.planner} checkpoint; the baseline is a deterministic one"
+                )
+        for name, model in models.items():
+            check_fits(model, split, args.checkpoint if name == "vadv2" else args.baseline)
     except (CheckpointError, FileNotFoundError, ValueError) as exc:
         print(f"vadv2-eval: error: {exc}", file=sys.stderr)  # noqa: T201
         return 2
@@ -302,7 +323,12 @@ def main(argv: list[str] | None = None) -> int:
     ol.add_argument(
         "--split", default="test", choices=["train", "val", "test"], help="split to evaluate (default test)"
     )
-    ol.add_argument("--max-samples", type=int, default=0, help="evaluate only the first N samples (0: all)")
+    ol.add_argument(
+        "--max-samples",
+        type=integer_at_least(0),
+        default=0,
+        help="evaluate only the first N samples (0: all)",
+    )
     ol.add_argument("--out", default="runs/report.json", help="JSON report path (default runs/report.json)")
     ol.add_argument("--picture", help="PNG of one scene with the top-K trajectories coloured by probability")
     cal = sub.add_parser(
@@ -345,7 +371,7 @@ def main(argv: list[str] | None = None) -> int:
     cl.add_argument(
         "--split", default="test", choices=sorted(SEED_BASE), help="closed-loop seed range (default test)"
     )
-    cl.add_argument("--seed", type=int, help="first seed, overriding the split's range")
+    cl.add_argument("--seed", type=integer_at_least(0), help="first seed, overriding the split's range")
     cl.add_argument(
         "--env",
         default=",".join(SCENES),
@@ -364,7 +390,9 @@ def main(argv: list[str] | None = None) -> int:
         help="comma-separated thresholds for the switching study (vadv2-switch at each)",
     )
     cl.add_argument("--workers", type=integer_at_least(1), default=2, help="episode processes (default 2)")
-    cl.add_argument("--threads", type=int, default=1, help="inference threads per process (default 1)")
+    cl.add_argument(
+        "--threads", type=integer_at_least(1), default=1, help="inference threads per process (default 1)"
+    )
     cl.add_argument(
         "--out",
         default="runs/closed-loop.json",
@@ -372,7 +400,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     cl.add_argument("--gif", help="also write an animated GIF of one episode with the top-K drawn")
     cl.add_argument("--gif-policy", default="vadv2-switch", choices=POLICIES, help="policy shown in the GIF")
-    cl.add_argument("--gif-episode", type=int, default=0, help="which of the seeds the GIF shows")
+    cl.add_argument(
+        "--gif-episode", type=integer_at_least(0), default=0, help="which of the seeds the GIF shows"
+    )
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     if args.command == "closed-loop":

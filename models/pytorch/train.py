@@ -69,7 +69,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "replace the checkpoint's vocabulary by a new one drawn from this run's data)",
     )
     p.add_argument("--tiny", action="store_true", help="the tiny test configuration (CI)")
-    p.add_argument("--vocab-size", type=integer_at_least(1), help="override N")
+    p.add_argument("--vocab-size", type=integer_at_least(2), help="override N")
     p.add_argument(
         "--train-vocab-subset",
         type=integer_at_least(0),

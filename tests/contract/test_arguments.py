@@ -1,6 +1,8 @@
 """The command lines refuse bad values at parse time (argparse's usage line, exit 2), before any
 work: a negative episode count or a NaN duration once started workers that never finished."""
 
+from pathlib import Path
+
 import pytest
 
 from vadv2.evaluation.evaluate import main as eval_main
@@ -51,6 +53,12 @@ def test_bad_values_are_usage_errors(main, argv, message, capsys):
             "lanes_count",
         ),
         (["--policies", "deterministic"], "needs --baseline"),
+        # session 10, a probe of configurations: each was a traceback or a silently wrong report
+        (["--policies", "vadv2", "--gif", "x.gif", "--gif-policy", "deterministic"], "needs --baseline"),
+        (["--policies", "vadv2", "--env-config", '{"duration": 0}'], "may not set ['duration']"),
+        (["--policies", "vadv2", "--env-config", '{"observation": {"type": "Kinematics"}}'], "may not set"),
+        (["--policies", "vadv2", "--env", "racetrack-v0"], "racetrack-v0 is not supported"),
+        (["--policies", "vadv2", "--env", "highway-dense,intersection-v0"], "intersection-v0 on its own"),
     ],
 )
 def test_closed_loop_refuses_a_bad_environment_before_any_episode(argv, message, capsys, tiny_model_dir):
@@ -97,3 +105,28 @@ def test_training_refuses_data_too_small_for_its_batch_or_vocabulary(
     assert rc == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "run" / "best.pt").exists()
+
+
+def test_wrong_pairings_of_checkpoint_data_and_planner_are_one_line(
+    tiny_run, tiny_data, tiny_model_dir, tmp_path, capsys
+):
+    """A probabilistic checkpoint as the deterministic baseline was driven and reported as the
+    "deterministic" row; a full-size checkpoint on --tiny data, or a --tiny export driving full-size
+    data, were tracebacks; a --seed-offset past the split's seeds left an empty --out."""
+    from vadv2.evaluation.data import main as recovery_main
+
+    ckpt = str(tiny_run / "best.pt")
+    cl = ["closed-loop", "--model-dir", str(tiny_model_dir), "--episodes", "1"]
+    assert eval_main([*cl, "--policies", "deterministic", "--baseline", ckpt]) == 2
+    assert "is a probabilistic checkpoint" in capsys.readouterr().err
+    assert eval_main(["open-loop", ckpt, "--data", str(tiny_data), "--baseline", ckpt]) == 2
+    assert "is a probabilistic checkpoint" in capsys.readouterr().err
+    shipped = Path(__file__).resolve().parents[2] / "models" / "default" / "vadv2.pt"
+    assert eval_main(["open-loop", str(shipped), "--data", str(tiny_data)]) == 2
+    assert "expects 64x192 frames, the data holds 32x64" in capsys.readouterr().err
+    out = tmp_path / "d"
+    assert recovery_main(["--out", str(out), "--driver", "vadv2", "--planner-dir", str(tiny_model_dir)]) == 2
+    assert "export a model of the same sensor" in capsys.readouterr().err
+    assert data_main(["--out", str(out), "--tiny", "--seed-offset", "999999", "--train-episodes", "2"]) == 2
+    assert "leave the split's range" in capsys.readouterr().err
+    assert not out.exists()

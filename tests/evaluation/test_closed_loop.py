@@ -98,7 +98,7 @@ def test_handing_back_to_the_rule_based_planner_keeps_the_current_lane():
     assert ego.target_lane_index == lane_now  # MOBIL restarts from where the learned plan left it
 
 
-def test_closed_loop_smoke_with_the_tiny_model(tiny_model_dir, tiny_checkpoint, tmp_path, monkeypatch):
+def test_closed_loop_smoke_with_the_tiny_model(tiny_model_dir, tiny_baseline, tmp_path, monkeypatch):
     monkeypatch.setenv("VADV2_THRESHOLD_MAX", "1.0")  # the in-process pipeline reads the service's settings
     out = tmp_path / "cl.json"
     gif = tmp_path / "cl.gif"
@@ -108,7 +108,7 @@ def test_closed_loop_smoke_with_the_tiny_model(tiny_model_dir, tiny_checkpoint, 
             "--model-dir",
             str(tiny_model_dir),
             "--baseline",
-            str(tiny_checkpoint),
+            str(tiny_baseline),
             "--episodes",
             "2",
             "--duration",

@@ -130,7 +130,7 @@ def test_torchrun_ddp_two_processes(tiny_data, tmp_path):
     assert provenance["world_size"] == 2 and provenance["history"][0]["step"] == 3
 
 
-def test_open_loop_report(tiny_data, tiny_run, tmp_path):
+def test_open_loop_report(tiny_data, tiny_run, tiny_baseline, tmp_path):
     out = tmp_path / "report.json"
     picture = tmp_path / "scene.png"
     assert (
@@ -139,7 +139,7 @@ def test_open_loop_report(tiny_data, tiny_run, tmp_path):
                 "open-loop",
                 str(tiny_run / "best.pt"),
                 "--baseline",
-                str(tiny_run / "best.pt"),
+                str(tiny_baseline),
                 "--data",
                 str(tiny_data),
                 "--out",
@@ -158,10 +158,7 @@ def test_open_loop_report(tiny_data, tiny_run, tmp_path):
         "l2_3s_within_1.1x_deterministic",
         "ece_at_most_0.05",
     }
-    # The same checkpoint as its own baseline meets the comparative targets exactly.
-    assert (
-        report["targets"]["collision_3s_not_above_deterministic"]
-        and report["targets"]["l2_3s_within_1.1x_deterministic"]
-    )
+    assert report["deterministic"]["planner"] == "deterministic"
+    assert all(isinstance(v, bool) for v in report["targets"].values())
     assert 0 <= report["vadv2"]["calibration"]["ece"] <= 1
     assert picture.stat().st_size > 1000

@@ -12,8 +12,10 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 
+from vadv2_client.errors import PlannerError
+
 from vadv2.contract.config import VADv2Config
-from vadv2.models.data.highway import make_env
+from vadv2.models.data.highway import LOOP_KEYS, UNSUPPORTED_ENVS, make_env
 
 from .episode import POLICIES, SEED_BASE, LoopSettings, PlannerSource, episode_job, run_episode
 from .report import GIF_VIEW, markdown, plot, write_gif
@@ -40,6 +42,15 @@ def run(args) -> int:
     except ValueError as exc:
         print(f"vadv2-eval: error: --env-config: {exc}", file=sys.stderr)
         return 2
+    owned = sorted(set(env_config) & set(LOOP_KEYS))
+    if owned:
+        # {"duration": 0} scored every policy perfect on no steps; the report said 30 s.
+        print(
+            f"vadv2-eval: error: --env-config may not set {owned}: the loop sets them from the model "
+            "and --duration",
+            file=sys.stderr,
+        )
+        return 2
     thresholds = args.thresholds or []
     if args.url:
         source = PlannerSource(url=args.url)
@@ -60,10 +71,30 @@ def run(args) -> int:
         from vadv2.service.settings import Settings
 
         threshold = Settings.model_fields["confidence_threshold"].default
-    if "deterministic" in policies and not args.baseline:
+    deterministic = "deterministic" in policies or (args.gif and args.gif_policy == "deterministic")
+    if deterministic and not args.baseline:
         print("vadv2-eval: error: the deterministic policy needs --baseline CHECKPOINT", file=sys.stderr)
         return 2
+    if deterministic:
+        try:
+            _check_baseline(args.baseline)
+        except (ValueError, OSError) as exc:
+            print(f"vadv2-eval: error: --baseline: {exc}", file=sys.stderr)
+            return 2
     scenes = args.env.split(",")
+    for scene in scenes:
+        if scene in UNSUPPORTED_ENVS:
+            print(
+                f"vadv2-eval: error: --env {scene} is not supported: {UNSUPPORTED_ENVS[scene]}",
+                file=sys.stderr,
+            )
+            return 2
+    if "intersection-v0" in scenes and set(scenes) != {"intersection-v0"}:
+        # Creating it changes highway-env's IDM constants for the whole process (the checks below
+        # build every env here, and the workers are forked from here): the other scenes' episodes
+        # would change with it.
+        print("vadv2-eval: error: run --env intersection-v0 on its own", file=sys.stderr)
+        return 2
     for scene in dict.fromkeys(scenes):  # here, once, not as a traceback from every worker
         try:
             env = make_env(scene, config, args.duration, env_config)
@@ -105,7 +136,11 @@ def run(args) -> int:
                     child.terminate()
                 raise
             pool.shutdown()
-    except (ValueError, OSError) as exc:
+    except (
+        ValueError,
+        OSError,
+        PlannerError,
+    ) as exc:  # PlannerError: the server at --url refused or went away
         print(f"vadv2-eval: error: {exc}", file=sys.stderr)
         return 2
     reference = {(e["scene"], e["seed"]): e["progress_m"] for e in results if e["policy"] == "expert"}
@@ -152,6 +187,17 @@ def run(args) -> int:
         report["targets"],
     )
     return 0
+
+
+def _check_baseline(path: str) -> None:
+    from vadv2.models.checkpoint import load_checkpoint
+
+    planner = load_checkpoint(path)[0].config.planner
+    if planner != "deterministic":
+        # A probabilistic one was driven and reported as the "deterministic" row.
+        raise ValueError(
+            f"{path} is a {planner} checkpoint; the deterministic policy needs a deterministic one"
+        )
 
 
 def settings_for_gif(settings: LoopSettings) -> LoopSettings:

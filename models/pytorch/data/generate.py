@@ -176,16 +176,29 @@ def main(argv: list[str] | None = None, drivers: Mapping[str, Driver] | None = N
     if out.exists() and not out.is_dir():
         print(f"vadv2-data: error: --out {out} is a file, not a folder", file=sys.stderr)  # noqa: T201
         return 2
-    out.mkdir(parents=True, exist_ok=True)
     counts = {"train": args.train_episodes, "val": args.val_episodes, "test": args.test_episodes}
     jobs = []
-    for split, n in counts.items():
-        # Scene families take turns, so every split holds every family.
-        episodes = [(scenes[i % len(scenes)], seed) for i, seed in enumerate(split_seeds(split, n, args.seed_offset))]
-        for k in range(0, len(episodes), SHARD_EPISODES):
-            jobs.append((split, str(out / f"{split}-{k // SHARD_EPISODES:05d}.npz"), episodes[k : k + SHARD_EPISODES]))
+    try:
+        for split, n in counts.items():
+            # Scene families take turns, so every split holds every family.
+            episodes = [(scenes[i % len(scenes)], seed) for i, seed in enumerate(split_seeds(split, n, args.seed_offset))]
+            for k in range(0, len(episodes), SHARD_EPISODES):
+                jobs.append((split, str(out / f"{split}-{k // SHARD_EPISODES:05d}.npz"), episodes[k : k + SHARD_EPISODES]))
+    except ValueError as exc:  # --seed-offset past the split's seeds: before any folder is made
+        print(f"vadv2-data: error: --seed-offset: {exc}", file=sys.stderr)  # noqa: T201
+        return 2
+    sensor = {k: config.to_dict()[k] for k in ("image_history", "image_height", "image_width", "image_scale", "num_waypoints", "dt", "map_points")}
     manifest_path = out / "manifest.json"
     manifest = json.loads(manifest_path.read_text()) if manifest_path.exists() else {"shards": {}}
+    made = {k: manifest.get(k) for k in ("config", "scenes", "driver", "seed_offset")}
+    asked = {"config": sensor, "scenes": scenes, "driver": args.driver, "seed_offset": args.seed_offset}
+    if manifest["shards"] and made != asked:
+        # Resuming keeps the shards already made: with other settings the folder would mix two
+        # data sets under one manifest (tiny shards listed as full-size ones).
+        differ = sorted(k for k in asked if made[k] != asked[k])
+        print(f"vadv2-data: error: --out {out} holds data made with other {differ}; resume with the same flags or use another --out", file=sys.stderr)  # noqa: T201
+        return 2
+    out.mkdir(parents=True, exist_ok=True)
     todo = [j for j in jobs if Path(j[1]).name not in manifest["shards"]]  # resumable: done shards are kept
     log.info("%d shards (%d already done), %d workers", len(jobs), len(jobs) - len(todo), args.workers)
     start = time.time()
@@ -201,7 +214,7 @@ def main(argv: list[str] | None = None, drivers: Mapping[str, Driver] | None = N
                      result["samples"], len(result["dropped"]), rate)
     manifest.update(
         {
-            "config": {k: config.to_dict()[k] for k in ("image_history", "image_height", "image_width", "image_scale", "num_waypoints", "dt", "map_points")},
+            "config": sensor,
             "scenes": scenes,
             "duration_s": args.duration,
             "split_seed_base": SPLIT_SEED_BASE,

@@ -55,6 +55,13 @@ SCENES: dict[str, tuple[str, dict]] = {
 }
 
 
+# Set by make_env from the model and the loop: an override would change what the model sees or how
+# often it plans while the reports still state the loop's figures.
+LOOP_KEYS = ("duration", "observation", "policy_frequency", "simulation_frequency")
+# highway-env ids whose ego the expert and the follower cannot drive (no lane-following ego).
+UNSUPPORTED_ENVS = {"racetrack-v0": "its ego has no target lane for IDM + MOBIL", "two-way-v0": "its ego is not speed-controlled"}
+
+
 def make_env(
     scene: str,
     config: VADv2Config,
