@@ -62,3 +62,15 @@ def test_generation_is_deterministic(tiny_data, tmp_path):
     n = len(again["frame_index"])
     np.testing.assert_array_equal(again["trajectory"], first["trajectory"][:n])
     np.testing.assert_array_equal(again["frames"], first["frames"][: len(again["frames"])])
+
+
+def test_every_environment_stops_at_duration(tmp_path):
+    """merge-v0 ignores highway-env's `duration` (no step cap): its expert episodes ran to the end
+    of the road (16.5 s of frames) whatever --duration said."""
+    from vadv2.models.data.generate import main as generate
+
+    out = tmp_path / "merge"
+    argv = ["--out", str(out), "--tiny", "--scenes", "merge", "--duration", "5", "--workers", "1"]
+    assert generate([*argv, "--train-episodes", "1", "--val-episodes", "0", "--test-episodes", "0"]) == 0
+    with np.load(out / "train-00000.npz") as shard:
+        assert len(shard["frames"]) == 10  # 5 s at 2 Hz

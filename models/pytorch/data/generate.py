@@ -60,7 +60,8 @@ def run_episode(scene: str, seed: int, config: VADv2Config, duration: float) -> 
         agents.append(hw.nearby_agents(env))
         maps.append(hw.map_polylines(env, config.map_points))
         _, _, terminated, truncated, info = env.step(None)
-        done = terminated or truncated
+        # merge-v0 has no step cap and ignores `duration`: cap every env here, as the loop does.
+        done = terminated or truncated or len(frames) >= round(duration * hw.POLICY_FREQUENCY)
         if ego.crashed:
             env.close()
             return None
