@@ -27,15 +27,11 @@ def _recovery(driver: str):
             from vadv2.service.settings import default_model_dir
 
             planner_dir = str(args.planner_dir or default_model_dir())
-            served = load_manifest(
-                Path(planner_dir)
-            ).manifest.config  # ModelDirError here, not from every worker
+            # ModelDirError here, not from every worker; a sensor of another size too.
+            served = load_manifest(Path(planner_dir)).manifest.config
             config = tiny_config() if args.tiny else VADv2Config()
-            if (served.image_history, served.image_height, served.image_width) != (
-                config.image_history,
-                config.image_height,
-                config.image_width,
-            ):
+            sensor = ("image_history", "image_height", "image_width")
+            if [getattr(served, k) for k in sensor] != [getattr(config, k) for k in sensor]:
                 raise ModelDirError(
                     f"{planner_dir} sees {served.image_history} x {served.image_height}x{served.image_width} frames, "
                     f"this data is {config.image_history} x {config.image_height}x{config.image_width}"

@@ -82,18 +82,6 @@ def all_logits(model: VADv2, split: DemoSplit, batch_size: int = 64) -> torch.Te
     return torch.cat(out)
 
 
-def check_fits(model: VADv2, split: DemoSplit, what: str) -> None:
-    """A checkpoint and a data folder of different sensor sizes (a --tiny one and a full one) are
-    a usage error, as vadv2-train says, not a traceback from the feature builder."""
-    config = model.config
-    if split.frames.shape[1:] != (config.image_height, config.image_width):
-        raise ValueError(
-            f"{what} expects {config.image_height}x{config.image_width} frames, the data holds "
-            f"{split.frames.shape[1]}x{split.frames.shape[2]} (data made with vadv2-data --tiny goes "
-            "with --tiny models)"
-        )
-
-
 OBJECTIVE_TEXT = {"nll": "NLL of the best-matching entry", "top1_ece": "top-1 ECE (10 bins)"}
 
 
@@ -106,7 +94,7 @@ def calibrate(args) -> int:
     try:
         model, provenance = load_checkpoint(args.checkpoint)
         val, test = load_split(args.data, "val"), load_split(args.data, "test")
-        check_fits(model, val, args.checkpoint)
+        val.check_sensor(model.config.image_height, model.config.image_width, args.checkpoint)
     except (CheckpointError, FileNotFoundError, ValueError) as exc:
         print(f"vadv2-eval: error: {exc}", file=sys.stderr)  # noqa: T201
         return 2
@@ -261,15 +249,12 @@ def draw_scene(
 def open_loop(args) -> int:
     try:
         split = load_split(args.data, args.split)
+        paths = {"vadv2": args.checkpoint, "deterministic": args.baseline}
         models = {"vadv2": load_checkpoint(args.checkpoint)[0]}
         if args.baseline:
-            models["deterministic"] = load_checkpoint(args.baseline)[0]
-            if models["deterministic"].config.planner != "deterministic":
-                raise ValueError(
-                    f"--baseline {args.baseline} is a {models['deterministic'].config.planner} checkpoint; the baseline is a deterministic one"
-                )
+            models["deterministic"] = load_checkpoint(args.baseline, planner="deterministic")[0]
         for name, model in models.items():
-            check_fits(model, split, args.checkpoint if name == "vadv2" else args.baseline)
+            split.check_sensor(model.config.image_height, model.config.image_width, paths[name])
     except (CheckpointError, FileNotFoundError, ValueError) as exc:
         print(f"vadv2-eval: error: {exc}", file=sys.stderr)  # noqa: T201
         return 2

@@ -124,9 +124,13 @@ def read_checkpoint(path: str | Path) -> dict:
     return payload
 
 
-def load_checkpoint(path: str | Path) -> tuple[VADv2, dict]:
-    """A model in eval mode with the checkpoint's weights, and its provenance."""
+def load_checkpoint(path: str | Path, planner: str | None = None) -> tuple[VADv2, dict]:
+    """A model in eval mode with the checkpoint's weights, and its provenance. With `planner`, a
+    checkpoint of the other planner is a CheckpointError (a probabilistic one passed as the
+    deterministic baseline was driven and reported as the baseline)."""
     payload = read_checkpoint(path)
+    if planner is not None and payload["config"].planner != planner:
+        raise CheckpointError(f"{path} is a {payload['config'].planner} checkpoint; expected a {planner} one")
     try:
         model = VADv2(payload["config"], payload["vocabulary"])
         model.load_state_dict(payload["state_dict"])

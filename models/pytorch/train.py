@@ -307,11 +307,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         train, val = load_split(args.data, "train"), load_split(args.data, "val")
         config, init = build_config(args, out)
-        if train.frames.shape[1:] != (config.image_height, config.image_width):
-            raise UsageError(
-                f"data frames are {train.frames.shape[1:]}, the config expects "
-                f"{(config.image_height, config.image_width)} (use --tiny for data made with vadv2-data --tiny)"
-            )
+        train.check_sensor(config.image_height, config.image_width, "the config")
         if len(train) < args.batch_size * world:
             # Batches are full ones only: otherwise the run takes no step and exits 0 untrained.
             raise UsageError(

@@ -76,8 +76,10 @@ def run(args) -> int:
         print("vadv2-eval: error: the deterministic policy needs --baseline CHECKPOINT", file=sys.stderr)
         return 2
     if deterministic:
-        try:
-            _check_baseline(args.baseline)
+        from vadv2.models.checkpoint import load_checkpoint
+
+        try:  # here, once, not in every worker
+            load_checkpoint(args.baseline, planner="deterministic")
         except (ValueError, OSError) as exc:
             print(f"vadv2-eval: error: --baseline: {exc}", file=sys.stderr)
             return 2
@@ -136,11 +138,8 @@ def run(args) -> int:
                     child.terminate()
                 raise
             pool.shutdown()
-    except (
-        ValueError,
-        OSError,
-        PlannerError,
-    ) as exc:  # PlannerError: the server at --url refused or went away
+    # PlannerError: the server at --url refused a request or went away.
+    except (ValueError, OSError, PlannerError) as exc:
         print(f"vadv2-eval: error: {exc}", file=sys.stderr)
         return 2
     reference = {(e["scene"], e["seed"]): e["progress_m"] for e in results if e["policy"] == "expert"}
@@ -187,17 +186,6 @@ def run(args) -> int:
         report["targets"],
     )
     return 0
-
-
-def _check_baseline(path: str) -> None:
-    from vadv2.models.checkpoint import load_checkpoint
-
-    planner = load_checkpoint(path)[0].config.planner
-    if planner != "deterministic":
-        # A probabilistic one was driven and reported as the "deterministic" row.
-        raise ValueError(
-            f"{path} is a {planner} checkpoint; the deterministic policy needs a deterministic one"
-        )
 
 
 def settings_for_gif(settings: LoopSettings) -> LoopSettings:

@@ -90,7 +90,7 @@ class CheckpointPlanner:
         from vadv2.models.checkpoint import load_checkpoint
 
         torch.set_num_threads(max(threads, 1))
-        self.model = load_checkpoint(checkpoint)[0].float().eval()
+        self.model = load_checkpoint(checkpoint, planner="deterministic")[0].float().eval()
         self.spec = FeatureSpec.from_config(self.model.config)
 
     def plan(self, images, ego_state, navi, threshold: float, rule_filter: bool) -> Plan:

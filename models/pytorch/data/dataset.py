@@ -42,6 +42,15 @@ class DemoSplit:
     def subset(self, index: np.ndarray) -> DemoSplit:
         return DemoSplit(self.frames, {k: v[index] for k, v in self.arrays.items()})
 
+    def check_sensor(self, height: int, width: int, what: str) -> None:
+        """A model and data of different sensor sizes (a --tiny one and a full one) are a
+        ValueError naming both, not a traceback from the feature builder."""
+        if self.frames.shape[1:] != (height, width):
+            raise ValueError(
+                f"{what} expects {height}x{width} frames, the data holds {self.frames.shape[1]}x"
+                f"{self.frames.shape[2]} (data made with vadv2-data --tiny goes with --tiny models)"
+            )
+
 
 def data_folders(data: str | Path) -> list[Path]:
     """`--data` names one vadv2-data folder or several, comma-separated (demonstrations plus
