@@ -18,7 +18,7 @@ import numpy as np
 from vadv2.contract.conflict import MAP_AHEAD, conflict_labels
 from vadv2.contract.features import FeatureSpec
 from ..vocabulary import best_match
-from .generate import SAMPLE_KEYS
+from .generate import SAMPLE_KEYS, file_sha256
 
 log = logging.getLogger(__name__)
 
@@ -71,6 +71,10 @@ def load_split(data: str | Path, split: str) -> DemoSplit:
         except (ValueError, KeyError, TypeError, AttributeError) as exc:
             raise ValueError(f"{manifest_path}: not a vadv2-data manifest ({type(exc).__name__}: {exc})") from None
         for name in names:
+            expected = shards[name].get("sha256")
+            # A shard truncated or overwritten in a clone trains on whatever it holds otherwise.
+            if expected and file_sha256(folder / name) != expected:
+                raise ValueError(f"{folder / name}: sha256 differs from {manifest_path}'s; regenerate it with the manifest's command")
             with np.load(folder / name, allow_pickle=False) as shard:
                 for k in arrays:
                     arrays[k].append(shard[k] + offset if k == "frame_index" else shard[k])

@@ -10,8 +10,11 @@ overlap, and the test range is never used for tuning.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import logging
+import shlex
+import subprocess
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -126,7 +129,26 @@ def _shard_job(path: str, jobs: list[tuple[str, int]], config_dict: dict, durati
     samples = write_shard(Path(path), kept) if kept else 0
     if not kept:
         Path(path).unlink(missing_ok=True)
-    return {"path": Path(path).name if kept else None, "samples": samples, "episodes": len(kept), "dropped": crashed}
+    digest = file_sha256(Path(path)) if kept else None
+    return {"path": Path(path).name if kept else None, "samples": samples, "episodes": len(kept), "dropped": crashed, "sha256": digest}
+
+
+def file_sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def source_commit(path: Path) -> str | None:
+    """The git commit `path` is checked out at ("+dirty" with uncommitted changes), so a manifest
+    names the code that made its shards; None outside a git checkout (an installed wheel)."""
+    def git(*args: str) -> str:
+        return subprocess.run(["git", "-C", str(path), *args], capture_output=True, text=True, check=True).stdout.strip()
+
+    try:
+        head = git("rev-parse", "HEAD")
+        dirty = git("status", "--porcelain", "--untracked-files=no")
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return head + ("+dirty" if dirty else "")
 
 
 def expert_driver(args: argparse.Namespace) -> tuple[Collect, str | None]:
@@ -215,6 +237,9 @@ def main(argv: list[str] | None = None, drivers: Mapping[str, Driver] | None = N
                      result["samples"], len(result["dropped"]), rate)
     manifest.update(
         {
+            "command": shlex.join(["vadv2-data", *(sys.argv[1:] if argv is None else argv)]),
+            "commit": source_commit(Path(__file__).parent),
+            "planner_commit": source_commit(Path(planner_dir)) if planner_dir else None,
             "config": sensor,
             "scenes": scenes,
             "duration_s": args.duration,
