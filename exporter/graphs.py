@@ -187,7 +187,7 @@ class RerankPlannerGraph(nn.Module):
     """planner.onnx's inputs and outputs, computed in two passes: the whole vocabulary is scored,
     its `k` best entries and the candidates are scored again by a second copy of the planner, and
     those logits replace the first pass's (one softmax spans everything, as in planner.onnx).
-    The exporter quantises only the first pass (`quantize_first_pass`), so the trajectories that
+    The exporter quantises only the first pass (`quantize.quantize_first_pass`), so the trajectories that
     decide the answer and the switching probability carry fp32 scores, and the cheap int8 pass
     only chooses which ones those are; its errors in the tail move the normaliser a little."""
 

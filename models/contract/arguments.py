@@ -58,6 +58,11 @@ def probabilities(text: str) -> list[float]:
     return [probability(part) for part in text.split(",")]
 
 
+def positive_numbers(text: str) -> tuple[float, ...]:
+    """A comma-separated list of positive numbers; an empty string is the empty list."""
+    return tuple(positive_number(part) for part in text.split(",")) if text else ()
+
+
 def version_number(text: str) -> str:
     # A folder of the model repository: the service finds versions by their digits, and a
     # name like ../x would write outside --out.

@@ -101,6 +101,10 @@ class VADv2Config:
 
     # Loss weights (Eq. 7 sums them with weight 1; kept explicit for ablations).
     conflict_weight: float = 1.0
+    # Seconds of headway in the conflict labels: besides a box overlap, a trajectory conflicts when,
+    # at its own and the agents' velocities, it would touch an agent within any of these times
+    # (conflict.closes_too_fast). Empty: the paper's overlap-only labels.
+    conflict_headway_s: tuple[float, ...] = ()
     agent_weight: float = 1.0
     map_weight: float = 1.0
 
@@ -126,6 +130,11 @@ class VADv2Config:
             value = getattr(self, name)
             if not _is_number(value) or not math.isfinite(value) or value <= 0:
                 raise ValueError(f"{name} must be a positive number, got {value!r}")
+        for value in self.conflict_headway_s:
+            if not _is_number(value) or not math.isfinite(value) or value <= 0:
+                raise ValueError(
+                    f"conflict_headway_s must hold positive seconds, got {self.conflict_headway_s!r}"
+                )
         if not _is_number(self.dropout) or not 0 <= self.dropout < 1:
             raise ValueError(f"dropout must lie in [0, 1), got {self.dropout!r}")
         for name in ("navi_classes", "ego_state_fields", "map_classes"):

@@ -46,6 +46,38 @@ def boxes_overlap(
     return overlap
 
 
+def _contacts(
+    trajectories: np.ndarray,
+    agent_boxes: np.ndarray,
+    agent_future: np.ndarray,
+    agent_future_valid: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The (trajectory, waypoint, agent) index triples, three (C,) arrays, where the ego box
+    overlaps an agent's box at the same time. Shapes as in `collides`."""
+    none = (np.zeros(0, int),) * 3
+    if len(agent_boxes) == 0:
+        return none
+    agent_pos = (agent_boxes[:, None, :2] + agent_future).transpose(1, 0, 2)  # (T, A, 2)
+    # Boxes whose centres are further apart than their half-diagonals sum cannot touch: only the
+    # few close (trajectory, time, agent) triples go through the exact test.
+    reach = np.hypot(EGO_LENGTH, EGO_WIDTH) / 2 + np.hypot(agent_boxes[:, 2], agent_boxes[:, 3]) / 2  # (A,)
+    d2 = ((trajectories[:, :, None, :] - agent_pos[None]) ** 2).sum(-1)  # (N, T, A)
+    n, t, a = np.nonzero((d2 <= reach**2) & agent_future_valid.T[None])
+    if len(n) == 0:
+        return none
+    ego_h = trajectory_headings(trajectories)  # (N, T)
+    agent_h = np.arctan2(agent_boxes[:, 5], agent_boxes[:, 4])  # (A,)
+    hit = boxes_overlap(
+        trajectories[n, t],
+        ego_h[n, t],
+        np.array([EGO_LENGTH, EGO_WIDTH]),
+        agent_pos[t, a],
+        agent_h[a],
+        agent_boxes[a, 2:4],
+    )
+    return n[hit], t[hit], a[hit]
+
+
 def collides(
     trajectories: np.ndarray,
     agent_boxes: np.ndarray,
@@ -58,28 +90,48 @@ def collides(
     agent_boxes (A, 6): x, y, length, width, cos, sin (ego frame, now); agent_future (A, T, 2)
     offsets from the agent's current position; agent_future_valid (A, T). Agents keep their
     current heading over the 3 s horizon (highway-env agents barely turn in that time)."""
-    if len(agent_boxes) == 0:
-        return np.zeros(len(trajectories), dtype=bool)
-    agent_pos = (agent_boxes[:, None, :2] + agent_future).transpose(1, 0, 2)  # (T, A, 2)
-    # Boxes whose centres are further apart than their half-diagonals sum cannot touch: only the
-    # few close (trajectory, time, agent) triples go through the exact test.
-    reach = np.hypot(EGO_LENGTH, EGO_WIDTH) / 2 + np.hypot(agent_boxes[:, 2], agent_boxes[:, 3]) / 2  # (A,)
-    d2 = ((trajectories[:, :, None, :] - agent_pos[None]) ** 2).sum(-1)  # (N, T, A)
-    n, t, a = np.nonzero((d2 <= reach**2) & agent_future_valid.T[None])
-    if len(n) == 0:
-        return np.zeros(len(trajectories), dtype=bool)
-    ego_h = trajectory_headings(trajectories)  # (N, T)
-    agent_h = np.arctan2(agent_boxes[:, 5], agent_boxes[:, 4])  # (A,)
-    hit = boxes_overlap(
-        trajectories[n, t],
-        ego_h[n, t],
-        np.array([EGO_LENGTH, EGO_WIDTH]),
-        agent_pos[t, a],
-        agent_h[a],
-        agent_boxes[a, 2:4],
-    )
     out = np.zeros(len(trajectories), dtype=bool)
-    out[n[hit]] = True
+    out[_contacts(trajectories, agent_boxes, agent_future, agent_future_valid)[0]] = True
+    return out
+
+
+HEADWAY_S = (0.5, 1.0)  # s: how far ahead both cars are projected at their current velocities
+LANE_CHANGE_Y = 1.0  # m of sideways travel from now beyond which the ego counts as changing lanes
+
+
+def closes_too_fast(
+    trajectories: np.ndarray,
+    agent_boxes: np.ndarray,
+    agent_future: np.ndarray,
+    agent_future_valid: np.ndarray,
+    dt: float,
+    headway: tuple[float, ...] = HEADWAY_S,
+) -> np.ndarray:
+    """(N,) bool: trajectories that reach a state from which, at every waypoint's own velocity
+    (the ego's and the agents'), the boxes would touch within `headway` seconds. This is the
+    time-to-collision check of NAVSIM's PDM score: a plan that stops a metre behind a braking
+    car, or cuts into a gap its follower closes in half a second, is as unsafe as one that
+    touches it, though no box overlaps inside the horizon.
+
+    As in NAVSIM, an agent behind the ego only counts while the ego changes lanes (more than
+    LANE_CHANGE_Y sideways from now): a car that closes on us from behind in our own lane is its
+    driver's to avoid. Shapes as in `collides`; dt is the waypoint spacing in seconds."""
+    out = np.zeros(len(trajectories), dtype=bool)
+    if len(agent_boxes) == 0:
+        return out
+    ego_v = np.diff(trajectories, axis=1, prepend=0.0) / dt  # (N, T, 2), from the origin (now)
+    agent_v = np.diff(agent_future, axis=1, prepend=0.0) / dt  # (A, T, 2)
+    ego_h = trajectory_headings(trajectories)  # (N, T)
+    for tau in headway:
+        n, t, a = _contacts(
+            trajectories + ego_v * tau, agent_boxes, agent_future + agent_v * tau, agent_future_valid
+        )
+        if len(n) == 0:
+            continue
+        gap = agent_boxes[a, :2] + agent_future[a, t] - trajectories[n, t]  # (C, 2) agent - ego, at t
+        ahead = gap[:, 0] * np.cos(ego_h[n, t]) + gap[:, 1] * np.sin(ego_h[n, t]) > 0
+        changing = np.abs(trajectories[n, t, 1]) > LANE_CHANGE_Y
+        out[n[ahead | changing]] = True
     return out
 
 
@@ -114,11 +166,15 @@ def conflict_labels(
     map_classes: np.ndarray,
     map_valid: np.ndarray,
     reach: float,
+    dt: float = 0.5,
+    headway: tuple[float, ...] = (),
 ) -> np.ndarray:
-    """One sample's labels: (N,) bool over the vocabulary (collision or off-road)."""
-    hit = collides(
-        vocabulary, agent_boxes[agent_valid], agent_future[agent_valid], agent_future_valid[agent_valid]
-    )
+    """One sample's labels: (N,) bool over the vocabulary (collision or off-road; with
+    `headway`, also closing on an agent too fast, `closes_too_fast` at waypoints `dt` apart)."""
+    agents = agent_boxes[agent_valid], agent_future[agent_valid], agent_future_valid[agent_valid]
+    hit = collides(vocabulary, *agents)
+    if headway:
+        hit |= closes_too_fast(vocabulary, *agents, dt, headway)
     lanes = map_points[map_valid & (map_classes == 0)]
     return hit | off_road(vocabulary, lanes, reach)
 

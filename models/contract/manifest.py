@@ -108,7 +108,7 @@ FileKey = Literal[
 ]
 
 
-# A faster planner graph may be served only where it chooses like fp32 (issue targets, on
+# A faster planner graph may be served only where it chooses like fp32 (the parity targets, on
 # validation scenes): the trajectory it ranks first keeps >= 0.95x fp32's top-1 probability in
 # >= 99.5 % of scenes (a swap inside a near-tie is allowed), |delta top-1 probability| p99 <= 0.01,
 # and at most 0.5 % of learned/fallback decisions flip at the switching threshold.

@@ -1,5 +1,6 @@
 """`vadv2-eval open-loop`: the paper's open-loop metrics on the test seeds (`vadv2-eval
-closed-loop`, driving with the planner in the loop, lives in the closed_loop package).
+closed-loop`, driving with the planner in the loop, lives in the closed_loop package, and
+`vadv2-eval calibrate` in calibrate.py).
 
     vadv2-eval open-loop runs/vadv2/best.pt --baseline runs/det/best.pt --out report.json
 
@@ -29,8 +30,9 @@ from vadv2.models.metrics import calibration, collision_at, l2_at
 from vadv2.models.model import VADv2
 from vadv2.models.vocabulary import best_match
 
+from .calibrate import OBJECTIVE_TEXT, calibrate
 from .closed_loop import cli as closed_loop
-from .closed_loop.episode import POLICIES, SEED_BASE
+from .closed_loop.episode import PLAN_RATES, POLICIES, SEED_BASE
 
 log = logging.getLogger("vadv2.eval")
 
@@ -64,120 +66,6 @@ def predict(model: VADv2, split: DemoSplit, batch_size: int = 64, top_k: int = 5
         "probabilities": np.concatenate(probs),
         "indices": np.concatenate(idxs),
     }
-
-
-@torch.no_grad()
-def all_logits(model: VADv2, split: DemoSplit, batch_size: int = 64) -> torch.Tensor:
-    """(S, N) logits over the whole vocabulary for every sample of a split."""
-    config = model.config
-    spec = FeatureSpec.from_config(config)
-    out = []
-    for start in range(0, len(split), batch_size):
-        index = np.arange(start, min(start + batch_size, len(split)))
-        a = split.arrays
-        f = spec.build_batch(
-            split.images(index, config.image_history), a["navi"][index], a["ego_state"][index]
-        )
-        out.append(model(*(torch.from_numpy(f[k]) for k in ("images", "navi", "ego_state")))[0].logits)
-    return torch.cat(out)
-
-
-OBJECTIVE_TEXT = {"nll": "NLL of the best-matching entry", "top1_ece": "top-1 ECE (10 bins)"}
-
-
-def calibrate(args) -> int:
-    """Fit the temperature on val, report top-1 ECE on test before and after, write the calibrated
-    checkpoint (temperature folded in) and a reliability diagram."""
-    from vadv2.models.calibration import fit_temperature, fold_temperature, nll, top1_calibration, top1_ece
-    from vadv2.models.checkpoint import save_checkpoint
-
-    try:
-        model, provenance = load_checkpoint(args.checkpoint)
-        val, test = load_split(args.data, "val"), load_split(args.data, "test")
-        val.check_sensor(model.config.image_height, model.config.image_width, args.checkpoint)
-    except (CheckpointError, FileNotFoundError, ValueError) as exc:
-        print(f"vadv2-eval: error: {exc}", file=sys.stderr)  # noqa: T201
-        return 2
-    if model.config.planner != "probabilistic":
-        msg = "only the probabilistic planner has a distribution to calibrate"
-        print(f"vadv2-eval: error: {msg}", file=sys.stderr)  # noqa: T201
-        return 2
-    vocab = model.vocabulary.numpy()
-    val_logits = all_logits(model, val)
-    val_target = torch.from_numpy(best_match(val.arrays["trajectory"], vocab))
-    temperature = fit_temperature(val_logits, val_target, args.objective)
-    test_logits = all_logits(model, test)
-    test_target = torch.from_numpy(best_match(test.arrays["trajectory"], vocab))
-    before = top1_calibration(test_logits, test_target, 1.0)
-    after = top1_calibration(test_logits, test_target, temperature)
-    report = {
-        "temperature": temperature,
-        "objective": args.objective,
-        "fitted_on": f"{args.data} val ({len(val)} samples), {OBJECTIVE_TEXT[args.objective]}",
-        "val_nll": {
-            "before": nll(val_logits, val_target, 1.0),
-            "after": nll(val_logits, val_target, temperature),
-        },
-        "val_top1_ece": {
-            "before": top1_ece(val_logits, val_target, 1.0),
-            "after": top1_ece(val_logits, val_target, temperature),
-        },
-        "test_samples": len(test),
-        "test_top1_ece": {"before": before["ece"], "after": after["ece"]},
-        "test_top1_accuracy": before["accuracy"],  # the top-1 is the same at any T
-        "reliability": {"before": before["bins"], "after": after["bins"]},
-    }
-    fold_temperature(model, temperature)
-    save_checkpoint(
-        args.out,
-        model,
-        {
-            **provenance,
-            "calibration": {
-                k: report[k] for k in ("temperature", "objective", "fitted_on", "val_nll", "test_top1_ece")
-            },
-        },
-    )
-    report_path = Path(args.report)
-    report_path.parent.mkdir(parents=True, exist_ok=True)
-    report_path.write_text(json.dumps(report, indent=2) + "\n")
-    if args.picture:
-        reliability_diagram(Path(args.picture), before, after, temperature)
-    log.info(
-        "temperature %.3f: test top-1 ECE %.3f -> %.3f; wrote %s and %s",
-        temperature,
-        before["ece"],
-        after["ece"],
-        args.out,
-        report_path,
-    )
-    return 0
-
-
-def reliability_diagram(path: Path, before: dict, after: dict, temperature: float) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(4.6, 4.2), dpi=110)
-    ax.plot([0, 1], [0, 1], ":", color="gray", label="perfect calibration")
-    for name, cal, style in (("before", before, "o--"), (f"after (T = {temperature:.2f})", after, "s-")):
-        conf = [b["confidence"] for b in cal["bins"]]
-        acc = [b["accuracy"] for b in cal["bins"]]
-        ax.plot(conf, acc, style, label=f"{name}: ECE {cal['ece']:.3f}")
-    ax.set(
-        xlabel="top-1 probability",
-        ylabel="top-1 accuracy (best-matching entry)",
-        xlim=(0, 1),
-        ylim=(0, 1),
-        title="VADv2 top-1 reliability, test split",
-    )
-    ax.legend(fontsize=8, loc="upper left")
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
 
 
 def evaluate(model: VADv2, split: DemoSplit) -> tuple[dict, dict[str, np.ndarray]]:
@@ -365,6 +253,14 @@ def main(argv: list[str] | None = None) -> int:
     cl.add_argument("--env-config", help="JSON object of highway-env configuration overrides")
     cl.add_argument(
         "--duration", type=positive_number, default=30.0, help="episode length in seconds (default 30)"
+    )
+    cl.add_argument(
+        "--plan-hz",
+        type=int,
+        choices=PLAN_RATES,
+        default=PLAN_RATES[0],
+        help="how often every policy re-plans: 2 (the data's rate, one plan per waypoint) or 10 (every "
+        "simulation step, as a planner on a car runs); the sensor's frames stay 0.5 s apart (default 2)",
     )
     cl.add_argument(
         "--threshold", type=probability, help="confidence threshold of vadv2-switch (default: the service's)"

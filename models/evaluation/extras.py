@@ -4,7 +4,7 @@ The console scripts point here, not at the commands' own modules: those import t
 highway-env, onnx) at the top, so in the runtime-only install a user got a traceback. Here each
 command first checks that its extra is installed and otherwise prints one line naming it. This
 module imports only the standard library, so it runs in that install. It sits in the top layer
-(README "Layout and layering") because it starts commands of every package.
+(docs/development.md "Layout and layering") because it starts commands of every package.
 """
 
 from __future__ import annotations

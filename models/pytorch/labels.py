@@ -60,14 +60,17 @@ def prepare_vocabulary(args, config: VADv2Config, train: DemoSplit, out: Path) -
     return drawn[method]
 
 
-def prepare_labels(split: DemoSplit, vocab: np.ndarray, path: Path, workers: int) -> dict[str, np.ndarray]:
-    key = hashlib.sha256(vocab.tobytes() + split.arrays["trajectory"].tobytes()).hexdigest()[:16]
+def prepare_labels(
+    split: DemoSplit, vocab: np.ndarray, config: VADv2Config, path: Path, workers: int
+) -> dict[str, np.ndarray]:
+    headway = np.asarray(config.conflict_headway_s, np.float64).tobytes()
+    key = hashlib.sha256(vocab.tobytes() + split.arrays["trajectory"].tobytes() + headway).hexdigest()[:16]
     if path.exists():
         with np.load(path) as cached:
             if str(cached["key"]) == key:
                 return {k: cached[k] for k in ("target_index", "conflict_bits")}
     start = time.perf_counter()
-    labels = compute_labels(split, vocab, workers)
+    labels = compute_labels(split, vocab, workers, config.dt, config.conflict_headway_s)
     np.savez(path, key=key, **labels)
     log.info("conflict labels for %d samples in %.0f s -> %s", len(split), time.perf_counter() - start, path)
     return labels
@@ -80,12 +83,13 @@ def build_labels(
     others wait and read the cached files."""
     if rank == 0:
         vocab = prepare_vocabulary(args, config, train, out)
-        train_labels = prepare_labels(train, vocab, out / "labels-train.npz", workers=os.cpu_count() or 1)
-        val_labels = prepare_labels(val, vocab, out / "labels-val.npz", workers=os.cpu_count() or 1)
+        workers = os.cpu_count() or 1
+        train_labels = prepare_labels(train, vocab, config, out / "labels-train.npz", workers)
+        val_labels = prepare_labels(val, vocab, config, out / "labels-val.npz", workers)
     if world > 1:
         dist.barrier()
     if rank != 0:
         vocab = load_vocabulary(out / "vocabulary.npy")[0]
-        train_labels = prepare_labels(train, vocab, out / "labels-train.npz", 1)
-        val_labels = prepare_labels(val, vocab, out / "labels-val.npz", 1)
+        train_labels = prepare_labels(train, vocab, config, out / "labels-train.npz", 1)
+        val_labels = prepare_labels(val, vocab, config, out / "labels-val.npz", 1)
     return vocab, train_labels, val_labels

@@ -10,7 +10,6 @@ schedule state); `--resume` continues from them. `best.pt` keeps the lowest vali
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import hashlib
 import json
@@ -26,7 +25,6 @@ import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
-from vadv2.contract.arguments import integer_at_least, non_negative_number
 from vadv2.contract.config import VADv2Config, tiny_config
 from vadv2.contract.features import FeatureSpec
 
@@ -36,101 +34,10 @@ from .labels import build_labels
 from .losses import sample_vocab_subset, vadv2_loss
 from .metrics import collision_at, l2_at
 from .model import VADv2
-from .vocabulary import VOCAB_METHODS, save_vocabulary
+from .train_arguments import parse_args
+from .vocabulary import save_vocabulary
 
 log = logging.getLogger("vadv2.train")
-
-
-def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(
-        prog="vadv2-train",
-        description="Train VADv2 (or the deterministic baseline) on vadv2-data demonstrations.",
-    )
-    p.add_argument(
-        "--data",
-        default="data/demos",
-        help="vadv2-data folder, or several comma-separated (demonstrations + recovery rounds) (default data/demos)",
-    )
-    p.add_argument("--out", default="runs/vadv2", help="run folder for checkpoints, vocabulary and logs")
-    p.add_argument(
-        "--planner",
-        choices=["probabilistic", "deterministic"],
-        default="probabilistic",
-        help="VADv2 or the regression ablation",
-    )
-    p.add_argument(
-        "--vocabulary",
-        help="reuse this vocabulary .npy (e.g. the probabilistic run's) instead of building one",
-    )
-    p.add_argument(
-        "--vocab-method",
-        choices=VOCAB_METHODS,
-        help="draw the vocabulary from the training trajectories this way (default kmedoids; with --init: "
-        "replace the checkpoint's vocabulary by a new one drawn from this run's data)",
-    )
-    p.add_argument("--tiny", action="store_true", help="the tiny test configuration (CI)")
-    p.add_argument("--vocab-size", type=integer_at_least(2), help="override N")
-    p.add_argument(
-        "--train-vocab-subset",
-        type=integer_at_least(0),
-        help="override the vocabulary entries scored per training batch (0: all)",
-    )
-    p.add_argument(
-        "--token-encoding",
-        choices=["paper", "vad"],
-        help="Eq. 2's frequency ladder: as printed in the paper, or as in the official VAD code (default: the config's)",
-    )
-    p.add_argument(
-        "--epochs", type=integer_at_least(1), default=8, help="passes over the training split (default 8)"
-    )
-    p.add_argument(
-        "--max-steps",
-        type=integer_at_least(0),
-        default=0,
-        help="stop after this many optimizer steps in all (0: no limit)",
-    )
-    p.add_argument(
-        "--batch-size", type=integer_at_least(1), default=64, help="samples per step per process (default 64)"
-    )
-    p.add_argument(
-        "--lr", type=non_negative_number, default=5e-4, help="peak AdamW learning rate (default 5e-4)"
-    )
-    p.add_argument(
-        "--weight-decay", type=non_negative_number, default=0.01, help="AdamW weight decay (default 0.01)"
-    )
-    p.add_argument(
-        "--warmup-steps",
-        type=integer_at_least(0),
-        default=200,
-        help="linear warm-up steps before the cosine decay (default 200)",
-    )
-    p.add_argument(
-        "--precision",
-        choices=["bf16", "fp32"],
-        default="bf16",
-        help="autocast precision for the forward pass (default bf16)",
-    )
-    p.add_argument(
-        "--val-samples",
-        type=integer_at_least(1),
-        default=2000,
-        help="validation samples evaluated each epoch (default 2000)",
-    )
-    p.add_argument("--seed", type=integer_at_least(0), default=0, help="random seed (default 0)")
-    p.add_argument(
-        "--threads",
-        type=integer_at_least(0),
-        default=0,
-        help="torch threads per process (0: cores / processes)",
-    )
-    p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt and OUT/resume.pt")
-    p.add_argument(
-        "--init",
-        help="start from this checkpoint's config, vocabulary, weights and ego normalisation with a fresh optimizer "
-        "and schedule (a DAgger round fine-tunes the previous round's model on the aggregated data); "
-        "--vocabulary or --vocab-method give it a new vocabulary of the same size",
-    )
-    return p.parse_args(argv)
 
 
 def setup_distributed() -> tuple[int, int, torch.device]:
@@ -224,6 +131,7 @@ def build_config(args, out: Path) -> tuple[VADv2Config, VADv2 | None]:
         "vocab_size": args.vocab_size,
         "train_vocab_subset": args.train_vocab_subset,
         "token_encoding": args.token_encoding,
+        "conflict_headway_s": args.conflict_headway,
     }
     config = config.replace(planner=args.planner, **{k: v for k, v in overrides.items() if v is not None})
     if args.vocabulary:

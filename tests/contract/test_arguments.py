@@ -53,7 +53,7 @@ def test_bad_values_are_usage_errors(main, argv, message, capsys):
             "lanes_count",
         ),
         (["--policies", "deterministic"], "needs --baseline"),
-        # session 10, a probe of configurations: each was a traceback or a silently wrong report
+        # configurations a user might try: each was once a traceback or a silently wrong report
         (["--policies", "vadv2", "--gif", "x.gif", "--gif-policy", "deterministic"], "needs --baseline"),
         (["--policies", "vadv2", "--env-config", '{"duration": 0}'], "may not set ['duration']"),
         (["--policies", "vadv2", "--env-config", '{"observation": {"type": "Kinematics"}}'], "may not set"),

@@ -1,6 +1,13 @@
 import numpy as np
 
-from vadv2.contract.conflict import MAP_AHEAD, collides, conflict_labels, off_road, perceived_conflicts
+from vadv2.contract.conflict import (
+    MAP_AHEAD,
+    closes_too_fast,
+    collides,
+    conflict_labels,
+    off_road,
+    perceived_conflicts,
+)
 
 
 def straight(speed: float, lateral_end: float = 0.0, t: int = 6) -> np.ndarray:
@@ -19,6 +26,31 @@ def test_collision_needs_the_same_place_at_the_same_time():
     # The same car driving away at our speed is never reached.
     moving = np.cumsum(np.full((1, 6, 2), [10.0, 0.0], np.float32), axis=1)
     assert not collides(trajs, boxes, moving, np.ones((1, 6), bool)).any()
+
+
+def moving(x: float, y: float, speed: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One agent at (x, y) driving at `speed` along x: boxes (1, 6), future (1, T, 2), valid (1, T)."""
+    future = np.stack([speed * 0.5 * np.arange(1, 7), np.zeros(6)], -1)[None].astype(np.float32)
+    return np.array([[x, y, 5.0, 2.0, 1.0, 0.0]], np.float32), future, np.ones((1, 6), bool)
+
+
+def test_closing_on_the_car_ahead_too_fast_is_a_conflict_though_no_box_touches():
+    slower_ahead = moving(45.0, 0.0, 10.0)
+    fast, calm = straight(20.0), straight(12.0)
+    trajs = np.stack([fast, calm])
+    assert not collides(trajs, *slower_ahead).any()  # 10 m apart at 3 s, closing at 10 m/s
+    assert closes_too_fast(trajs, *slower_ahead, dt=0.5).tolist() == [True, False]
+
+
+def test_a_gap_in_the_next_lane_is_too_small_when_its_follower_closes_it():
+    follower = moving(-20.0, 4.0, 24.0)  # in the left lane, 20 m behind, 4 m/s faster
+    keep, change = straight(20.0), straight(20.0, lateral_end=4.0)
+    trajs = np.stack([keep, change])
+    assert not collides(trajs, *follower).any()
+    assert closes_too_fast(trajs, *follower, dt=0.5).tolist() == [False, True]
+    # The same follower in our own lane is its driver's to avoid, as in NAVSIM's TTC.
+    behind = moving(-20.0, 0.0, 24.0)
+    assert not closes_too_fast(keep[None], *behind, dt=0.5).any()
 
 
 def test_off_road_is_more_than_half_a_lane_from_every_centreline():

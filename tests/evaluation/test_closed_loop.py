@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from vadv2.contract.config import VADv2Config
+from vadv2.contract.manifest import Manifest
 from vadv2.evaluation.closed_loop import control, scoring
 from vadv2.evaluation.closed_loop.episode import POLICIES, SEED_BASE, PlannerSource
 from vadv2.evaluation.closed_loop.planners import local_plan
@@ -30,6 +31,50 @@ def test_the_threshold_has_the_fewest_collisions_then_the_least_fallback():
     assert scoring.recommend_threshold(study) == 0.15  # a tie on collisions: less fallback, not more DS
     assert scoring.recommend_threshold(study, max_fallback=0.08) == 0.1
     assert scoring.recommend_threshold(study, max_fallback=0.01) is None
+
+
+def test_comfort_score_counts_the_samples_inside_nuplans_bounds():
+    t = np.arange(0, 10, 0.1)
+    cruise = scoring.comfort_score(t, np.full_like(t, 25.0), np.zeros_like(t))
+    assert cruise == 1.0
+    # Braking at 6 m/s^2 for the second half: beyond nuPlan's -4.05 m/s^2.
+    speed = np.where(t < 5, 25.0, 25.0 - 6.0 * (t - 5))
+    assert 0.4 < scoring.comfort_score(t, speed, np.zeros_like(t)) < 0.6
+    # A lane change of 3.5 m over 5 s at 25 m/s is within every bound.
+    u = np.clip((t - 2) / 5, 0, 1)
+    lateral_speed = 3.5 * 6 * (u - u**2) / 5
+    assert scoring.comfort_score(t, np.full_like(t, 25.0), np.arctan2(lateral_speed, 25.0)) == 1.0
+
+
+def test_auroc_is_the_chance_an_alarming_step_outranks_a_quiet_one():
+    positive = np.array([True, True, False, False])
+    assert scoring.auroc(np.array([0.9, 0.8, 0.1, 0.2]), positive) == 1.0
+    assert scoring.auroc(np.array([0.1, 0.2, 0.9, 0.8]), positive) == 0.0
+    assert scoring.auroc(np.full(4, 0.5), positive) == 0.5
+    assert scoring.auroc(np.array([0.3, 0.2]), np.array([True, True])) is None
+
+
+def test_signal_quality_marks_the_steps_within_3_s_of_an_incident():
+    def episode(signals, crash=None, offroad=()):
+        return {
+            "signals": signals,
+            "crashed": crash is not None,
+            "crash_time_s": crash,
+            "offroad_starts_s": list(offroad),
+        }
+
+    # Confidence falls before the crash at 5 s and before the excursion at 12 s; the clean
+    # episode stays confident but for one step.
+    crashed = episode([[t, 0.9 if t < 2 else 0.1, 0.5, 0.2] for t in (1.5, 2.0, 3.0, 4.0, 5.0)], crash=5.0)
+    wandered = episode(
+        [[t, 0.8 if t < 9 else 0.15, 0.4, 0.3] for t in (8.0, 9.0, 10.0, 11.5)], offroad=[12.0]
+    )
+    clean = episode([[t, 0.05 if t == 3.0 else 0.7, 0.3, 0.3] for t in np.arange(1.5, 10, 0.5).tolist()])
+    q = scoring.signal_quality([crashed, wandered, clean], threshold=0.2)
+    assert q["steps"] == 5 + 4 + 17 and q["steps_before_incident"] == 4 + 3  # 1.5 s is 3.5 s before
+    assert q["top1"]["auroc"] > 0.9
+    assert q["margin"]["auroc"] < q["top1"]["auroc"]  # the margin here says nothing
+    assert q["clean_fallback_at_threshold"] == pytest.approx(1 / 17)
 
 
 def test_planner_source_is_a_url_or_a_model_directory():
@@ -153,7 +198,10 @@ def test_closed_loop_smoke_with_the_tiny_model(tiny_model_dir, tiny_baseline, tm
     # merge-v0 has no step cap of its own: --duration must still end every episode.
     assert all(e["duration_s"] <= 4.0 + 1e-6 for e in episodes)
     assert pols["oracle"]["collision_rate"] == 0.0 and pols["oracle"]["offroad_rate"] == 0.0
-    assert out.with_suffix(".md").read_text().startswith("| policy |")
+    assert out.with_suffix(".md").read_text().startswith("Planning at 2 Hz.")
+    assert report["plan_hz"] == 2 and 0.0 <= pols["vadv2"]["comfort"] <= 1.0
+    top1_steps = sum(e["planning_steps"] for e in episodes if e["policy"] == "vadv2")
+    assert report["switching_signal"]["steps"] == top1_steps > 0
     assert out.with_suffix(".png").stat().st_size > 1000
     from PIL import Image
 
@@ -300,3 +348,49 @@ def test_sigterm_stops_a_closed_loop_run(tiny_model_dir, tmp_path, workers):
     assert proc.wait(timeout=60) == 128 + signal.SIGTERM
     assert time.monotonic() - start < 30  # one episode at most, never the 80 queued
     assert not (tmp_path / "cl.json").exists()
+
+
+def test_planning_at_10_hz_replans_every_simulation_step(tiny_model_dir, tmp_path):
+    steps, times = {}, {}
+    for hz in (2, 10):
+        out = tmp_path / f"cl-{hz}.json"
+        argv = [
+            "closed-loop",
+            "--model-dir",
+            str(tiny_model_dir),
+            "--policies",
+            "oracle,vadv2",
+            "--episodes",
+            "1",
+        ]
+        argv += [
+            "--duration",
+            "4",
+            "--workers",
+            "1",
+            "--env",
+            "highway-2lane",
+            "--plan-hz",
+            str(hz),
+            "--out",
+            str(out),
+        ]
+        assert evaluate(argv) == 0
+        assert json.loads(out.read_text())["plan_hz"] == hz
+        for e in json.loads(out.with_suffix(".episodes.json").read_text()):
+            steps[hz, e["policy"]] = e["planning_steps"]
+            times[hz, e["policy"]] = [row[0] for row in e["signals"]]
+    # Planning starts once the sensor's history (frames 0.5 s apart) is full, at either rate.
+    start = (Manifest.load(tiny_model_dir, verify=False).config.image_history - 1) * 0.5
+    assert steps[2, "oracle"] == steps[2, "vadv2"] == round((4 - start) / 0.5)
+    assert steps[10, "oracle"] == steps[10, "vadv2"] == round((4 - start) / 0.1)
+    assert times[10, "vadv2"][0] == pytest.approx(start) and np.diff(times[10, "vadv2"]) == pytest.approx(0.1)
+    assert times[2, "vadv2"] == pytest.approx(np.arange(start, 4, 0.5))
+
+
+def test_recovery_data_is_collected_at_the_datas_rate():
+    from vadv2.evaluation.closed_loop.episode import LoopSettings, run_episode
+
+    settings = LoopSettings(4.0, {}, None, None, 1, plan_hz=10)
+    with pytest.raises(ValueError, match="2 Hz"):
+        run_episode("dart", 0.0, "highway-2lane", 0, settings, VADv2Config(), labeller=lambda *a: None)

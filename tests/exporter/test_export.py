@@ -175,9 +175,10 @@ def test_int8_is_written_only_where_it_passes_the_gate(tiny_checkpoint, tiny_dat
 def test_int8_rerank_scores_its_top_entries_and_the_candidates_in_fp32(tiny_model, tmp_path):
     """RerankPlannerGraph with its first pass quantised: k entries (and every candidate) carry
     fp32's logits, the rest the quantised pass's; one softmax spans all."""
-    from vadv2.exporter.export import _planner_example, export_graph, quantize_first_pass
+    from vadv2.exporter.export import _planner_example, export_graph
     from vadv2.exporter.graphs import PlannerGraph, RerankPlannerGraph, planner_inputs, planner_outputs
     from vadv2.exporter.parity import parity_inputs
+    from vadv2.exporter.quantize import quantize_first_pass
 
     model = tiny_model.float().eval()
     inputs = parity_inputs(model, None, 4)

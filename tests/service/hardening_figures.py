@@ -1,4 +1,4 @@
-"""Issue 13's figures against a real vadv2-serve on loopback (a measurement, not a test):
+"""The reliability figures (docs/reliability.md) against a real vadv2-serve on loopback (a measurement, not a test):
 
     python -m tests.service.hardening_figures MODEL_DIR
 

@@ -1,4 +1,4 @@
-"""schemathesis over the live OpenAPI document of a real server (issue 13): no 5xx, every response
+"""schemathesis over the live OpenAPI document of a real server: no 5xx, every response
 as documented, and a request valid against the document is planned from (positive data
 acceptance). VADV2_FUZZ_EXAMPLES raises the per-operation example count for a longer run.
 

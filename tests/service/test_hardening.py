@@ -1,4 +1,4 @@
-"""Hostile input and hostile clients against a real vadv2-serve process (issue 13): every bad body
+"""Hostile input and hostile clients against a real vadv2-serve process: every bad body
 answers 4xx in the envelope naming the field, the limits hold while reading, the event loop keeps
 answering while large bodies decode, departed clients are not errors, SIGTERM exits 0."""
 
@@ -122,7 +122,7 @@ def catalogue(info):
         ("empty group v2", V2, json.dumps(v2_body(info, map_tokens={"shape": [1, 0, d], "datatype": "FP32", "data": []}, map_mask={"shape": [1, 0], "datatype": "BOOL", "data": []})).encode(), JSON, "map"),
         # 9. envelope for the router's own errors
         ("unknown path", "/nope", b"{}", JSON, None),
-        # 14. found by an adversarial probe (session 9): once 500s, wrong fields, or silent acceptance
+        # 14. found by an adversarial probe: once 500s, wrong fields, or silent acceptance
         ("v2 header length a unicode digit", V2, json.dumps(v2_body(info)).encode(), {**JSON, "Inference-Header-Content-Length": "\u00b2".encode("latin-1")}, "Inference-Header-Content-Length"),
         ("v2 header length that lies", V2, json.dumps(v2_body(info)).encode(), {**JSON, "Inference-Header-Content-Length": str(len(json.dumps(v2_body(info))) - 3)}, "Inference-Header-Content-Length"),
         ("5000-digit integer, v2", V2, json.dumps(v2_body(info)).replace("[20, 0, 0, 0, 0]", "[" + "1" * 5000 + ", 0, 0, 0, 0]").encode(), JSON, None),
@@ -137,7 +137,7 @@ def catalogue(info):
         ("b64 tensor without dtype", "/plan", json.dumps(scene(info, map={"tokens": {"b64": "", "shape": [0]}})).encode(), JSON, "scene.map.tokens.dtype"),
         ("ego_state with a string", "/plan", json.dumps({**scene(info), "ego_state": [1, 2, "x", 4, 5]}).encode(), JSON, "ego_state.2"),
         ("gzip body", "/plan", json.dumps(scene(info)).encode(), {**JSON, "Content-Encoding": "gzip"}, "Content-Encoding"),
-        # 15. session 10: a v2 id is bounded as the /plan request_id is (it was echoed whatever its size)
+        # 15. a v2 id is bounded as the /plan request_id is (it was echoed whatever its size)
         ("v2 id of 10,000 characters", V2, json.dumps({**v2_body(info), "id": "i" * 10_000}).encode(), JSON, "id"),
         ("request_id of 10,000 characters", "/plan", json.dumps({**scene(info), "request_id": "i" * 10_000}).encode(), JSON, "request_id"),
         # 13. safetensors refuses what JSON refuses

@@ -19,7 +19,7 @@ from vadv2.models.data.highway import LOOP_KEYS, UNSUPPORTED_ENVS, make_env
 
 from .episode import POLICIES, SEED_BASE, LoopSettings, PlannerSource, episode_job, run_episode
 from .report import GIF_VIEW, markdown, plot, write_gif
-from .scoring import recommend_threshold, summarize, targets
+from .scoring import recommend_threshold, signal_quality, summarize, targets
 
 log = logging.getLogger("vadv2.eval")
 
@@ -109,7 +109,7 @@ def run(args) -> int:
                 file=sys.stderr,
             )
             return 2
-    settings = LoopSettings(args.duration, env_config, source, args.baseline, args.threads)
+    settings = LoopSettings(args.duration, env_config, source, args.baseline, args.threads, args.plan_hz)
     base = SEED_BASE[args.split] if args.seed is None else args.seed
     seeds = [(scenes[i % len(scenes)], base + i) for i in range(args.episodes)]
     named = list(dict.fromkeys(["expert", *policies]))  # the expert is every route's reference
@@ -153,6 +153,7 @@ def run(args) -> int:
         "scenes": scenes,
         "env_config": env_config,
         "duration_s": args.duration,
+        "plan_hz": args.plan_hz,
         "planner": str(source),
         "baseline": args.baseline,
         "threshold": threshold,
@@ -165,6 +166,8 @@ def run(args) -> int:
             {"threshold": t, **summarize(by_run[("vadv2-switch", t)], reference)} for t in study
         ]
         report["recommended_threshold"] = recommend_threshold(report["threshold_study"])
+    if "vadv2" in named:
+        report["switching_signal"] = signal_quality(by_run[("vadv2", threshold)], threshold)
     report["targets"] = targets(report["policies"])
     if args.gif:
         recorder: list = []

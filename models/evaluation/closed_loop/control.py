@@ -78,6 +78,7 @@ def loop_ego_class():
             self.progress = 0.0  # m along the lanes, on the road
             self.offroad_s = 0.0
             self.offroad_events = 0  # separate excursions off the road (each is an infraction)
+            self.offroad_starts: list[float] = []  # s, when each excursion began
             self.was_on_road = True
             self.trace: list[tuple[float, float, float]] = []  # (t, speed, heading) per step
 
@@ -119,7 +120,9 @@ def loop_ego_class():
                     lane.local_coordinates(self.position)[0] - lane.local_coordinates(before)[0]
                 )
             else:
-                self.offroad_events += int(self.was_on_road)
+                if self.was_on_road:
+                    self.offroad_events += 1
+                    self.offroad_starts.append(round(self.clock, 2))
                 self.offroad_s += dt
             self.was_on_road = bool(self.on_road)  # numpy bools would reach the JSON report
             self.trace.append((self.clock, float(self.speed), float(self.heading)))

@@ -13,8 +13,12 @@ from vadv2.contract.config import VADv2Config
 from .control import Perturber, loop_ego_class, plan_to_world
 from .planners import CheckpointPlanner, ModelDirPlanner, ServicePlanner, local_plan
 from .report import snapshot_frame
+from .scoring import comfort_score
 
 POLICIES = ("expert", "oracle", "deterministic", "vadv2", "vadv2-switch", "vadv2-filter")
+# How often the loop re-plans: the 2 Hz of the data (one plan per waypoint step) or 10 Hz, every
+# simulation step, as a planner on a car runs. The sensor's frames stay 0.5 s apart at either.
+PLAN_RATES = (2, 10)
 # vadv2-data uses train 0+, val 1,000,000+, test 2,000,000+: closed loop gets ranges of its own.
 SEED_BASE = {"val": 3_000_000, "test": 4_000_000}
 
@@ -37,21 +41,32 @@ class Episode:
     mean_abs_jerk: float  # m/s^3
     mean_abs_lat_accel: float  # m/s^2
     p95_abs_lat_accel: float
+    comfort: float  # share of the 0.1 s samples within nuPlan's comfort bounds (scoring.COMFORT_BOUNDS)
+    plan_hz: int
     latency_ms: list[float]
+    # (t s, top-1 p, margin, normalised entropy) at every step the learned planner answered: what
+    # scoring.signal_quality reads to ask whether low confidence comes before a collision.
+    signals: list[list[float]]
+    offroad_starts_s: list[float]
 
 
-def comfort(trace: list[tuple[float, float, float]]) -> tuple[float, float, float]:
-    """(mean |jerk|, mean and 95th percentile |lateral acceleration|) from the per-step trace.
-    highway-env's kinematic model lets IDM's lane-keeping snap the heading within one step (tens
-    of m/s^2 for 0.1 s), so a percentile says more than the maximum."""
+def comfort(trace: list[tuple[float, float, float]]) -> tuple[float, float, float, float]:
+    """(mean |jerk|, mean and 95th percentile |lateral acceleration|, comfort score) from the
+    per-step trace. highway-env's kinematic model lets IDM's lane-keeping snap the heading within
+    one step (tens of m/s^2 for 0.1 s), so a percentile says more than the maximum."""
     if len(trace) < 4:
-        return 0.0, 0.0, 0.0
+        return 0.0, 0.0, 0.0, 1.0
     t, v, h = (np.array(c) for c in zip(*trace, strict=True))
     dt = np.diff(t)
     accel = np.diff(v) / dt
     jerk = np.diff(accel) / dt[1:]
     lat = v[1:] * np.diff(h) / dt
-    return float(np.abs(jerk).mean()), float(np.abs(lat).mean()), float(np.percentile(np.abs(lat), 95))
+    return (
+        float(np.abs(jerk).mean()),
+        float(np.abs(lat).mean()),
+        float(np.percentile(np.abs(lat), 95)),
+        comfort_score(t, v, h),
+    )
 
 
 @dataclass(frozen=True)
@@ -77,6 +92,7 @@ class LoopSettings:
     source: PlannerSource | None  # None where no learned planner drives (expert, oracle, DART)
     baseline: str | None
     threads: int
+    plan_hz: int = 2
 
 
 _PLANNERS: dict[str, object] = {}
@@ -115,8 +131,19 @@ def run_episode(
     current state (the DAgger collector records visited states this way)."""
     from vadv2.models.data import highway as hw
 
+    if settings.plan_hz not in PLAN_RATES:
+        raise ValueError(f"plan_hz {settings.plan_hz}: the loop plans at one of {PLAN_RATES} Hz")
+    if labeller is not None and settings.plan_hz != hw.POLICY_FREQUENCY:
+        # Recorded samples index consecutive frames as the sensor's history (0.5 s apart).
+        raise ValueError(f"recovery data is collected at the data's {hw.POLICY_FREQUENCY} Hz")
+    stride = settings.plan_hz // hw.POLICY_FREQUENCY  # loop steps between the sensor's frames
     env = hw.make_env(
-        scene, config, settings.duration, settings.env_config, "rgb_array" if recorder is not None else None
+        scene,
+        config,
+        settings.duration,
+        settings.env_config,
+        "rgb_array" if recorder is not None else None,
+        settings.plan_hz,
     )
     rng = np.random.default_rng(seed)
     env.reset(seed=seed)
@@ -125,14 +152,15 @@ def run_episode(
     base.observation_type.observe()  # re-render with the new ego as observer, as vadv2-data does
     planner = None if policy in ("expert", "oracle", "dart") else get_planner(policy, settings)
     perturb = Perturber(np.random.default_rng([seed, 1])) if policy == "dart" else None
-    frames, latency = [], []
+    frames, latency, signals = [], [], []
     steps = fallbacks = 0
     done = False
     while not done:
         base.enable_auto_render = False
         frames.append(hw.frames_to_sensor(base.observation_type.obs)[-1].copy())
         plan, latency_ms = None, 0.0
-        ego.scoring = len(frames) >= config.image_history
+        # Scoring starts at the same simulated time at every rate: once the sensor's history is full.
+        ego.scoring = len(frames) >= (config.image_history - 1) * stride + 1
         if ego.scoring and (labeller is not None or policy in ("oracle", "dart")):
             start = time.perf_counter()
             oracle = hw.expert_plan(env, config.num_waypoints, config.dt)
@@ -145,13 +173,15 @@ def run_episode(
         if planner is not None and ego.scoring:
             start = time.perf_counter()
             plan = planner.plan(
-                np.stack(frames[-config.image_history :]),
+                np.stack(frames[-1 - (config.image_history - 1) * stride :: stride]),  # (history, H, W)
                 hw.ego_state(ego),
                 0,  # 0: follow_lane
                 threshold if policy == "vadv2-switch" else 0.0,
                 policy == "vadv2-filter",
             )
             latency_ms = (time.perf_counter() - start) * 1000.0
+            c = plan.confidence
+            signals.append([round(ego.clock, 2), c.top1, c.margin, c.normalized_entropy])
         if plan is not None:
             steps += 1
             fallbacks += not plan.use_learned
@@ -168,7 +198,7 @@ def run_episode(
         done = terminated or truncated or ego.crashed or ego.clock >= settings.duration - 1e-6
     partner = _crash_partner(env, ego) if ego.crashed else None
     env.close()
-    jerk, lat_mean, lat_p95 = comfort(ego.trace)
+    jerk, lat_mean, lat_p95, comfortable = comfort(ego.trace)
     return Episode(
         policy=policy,
         threshold=threshold,
@@ -186,7 +216,11 @@ def run_episode(
         mean_abs_jerk=jerk,
         mean_abs_lat_accel=lat_mean,
         p95_abs_lat_accel=lat_p95,
+        comfort=comfortable,
+        plan_hz=settings.plan_hz,
         latency_ms=[round(x, 2) for x in latency],
+        signals=[[round(float(x), 4) for x in row] for row in signals],
+        offroad_starts_s=ego.offroad_starts,
     )
 
 

@@ -62,6 +62,7 @@ ROWS = (
     ("mean_abs_jerk", "mean abs jerk (m/s^3)", "{:.2f}"),
     ("mean_abs_lat_accel", "mean abs lat. acc (m/s^2)", "{:.3f}"),
     ("p95_abs_lat_accel", "p95 abs lat. acc (m/s^2)", "{:.2f}"),
+    ("comfort", "comfort (nuPlan bounds)", "{:.1%}"),
     ("fallback_rate", "fallback rate", "{:.1%}"),
     ("latency_ms_p50", "planner latency p50 (ms)", "{:.0f}"),
 )
@@ -77,12 +78,37 @@ def markdown(report: dict) -> str:
 
     pols = report["policies"]
     lines = [
+        f"Planning at {report.get('plan_hz', 2)} Hz.",
+        "",
         "| policy | episodes | " + " | ".join(label for _, label, _ in ROWS) + " |",
         "| --- | --- |" + " --- |" * len(ROWS),
     ]
     for name, m in pols.items():
         label = f"{name} (threshold {report['threshold']:g})" if name == "vadv2-switch" else name
         lines.append(f"| {label} | {m['episodes']} | " + " | ".join(fmt(m, k, f) for k, _, f in ROWS) + " |")
+    quality = report.get("switching_signal")
+    if quality:
+        lines += [
+            "",
+            f"Switching signal (VADv2 top-1 alone, {quality['steps']} planning steps, "
+            f"{quality['steps_before_incident']} within {quality['horizon_s']:g} s of a collision or an excursion):",
+            "",
+            "| signal | AUROC | fallback on clean episodes at 80 % recall |",
+            "| --- | --- | --- |",
+        ]
+        for name in ("top1", "margin", "entropy"):
+            row = quality[name]
+            cells = [
+                "-" if row[k] is None else f.format(row[k])
+                for k, f in (("auroc", "{:.3f}"), ("clean_fallback_at_80pct_recall", "{:.1%}"))
+            ]
+            lines.append(f"| {name} | {cells[0]} | {cells[1]} |")
+        clean = quality["clean_fallback_at_threshold"]
+        if clean is not None:
+            lines += [
+                "",
+                f"Top-1 below {report['threshold']:g} on clean episodes: {clean:.1%} of their steps",
+            ]
     if report.get("threshold_study"):
         lines += [
             "",

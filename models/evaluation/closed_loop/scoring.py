@@ -8,6 +8,18 @@ import numpy as np
 
 COLLISION_PENALTY = 0.60
 OFFROAD_PENALTY = 0.65  # per excursion off the road
+# nuPlan's comfort bounds (its ego_is_comfortable metric, which NAVSIM's PDM score reuses):
+# (signal, lower, upper) in m/s^2, m/s^3, rad/s, rad/s^2.
+COMFORT_BOUNDS = (
+    ("lon_accel", -4.05, 2.40),
+    ("lat_accel", -4.89, 4.89),
+    ("yaw_rate", -0.95, 0.95),
+    ("yaw_accel", -1.93, 1.93),
+    ("lon_jerk", -4.13, 4.13),
+    ("jerk", 0.0, 8.37),
+)
+SMOOTHING_WINDOW = 5  # samples (0.5 s at the 10 Hz simulation): Savitzky-Golay, as nuPlan filters
+WARNING_HORIZON_S = 3.0  # a planning step is "before an incident" when one follows within this
 
 
 def wilson(successes: int, n: int, z: float = 1.96) -> list[float]:
@@ -18,6 +30,94 @@ def wilson(successes: int, n: int, z: float = 1.96) -> list[float]:
     centre = (p + z * z / (2 * n)) / (1 + z * z / n)
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
     return [round(max(centre - half, 0.0), 4), round(min(centre + half, 1.0), 4)]
+
+
+def comfort_score(t: np.ndarray, speed: np.ndarray, heading: np.ndarray) -> float:
+    """Share of the trace's samples (t, speed, heading: (S,) each) inside every COMFORT_BOUNDS
+    bound. Derivatives are Savitzky-Golay filtered, as nuPlan's are: differenced 0.1 s samples
+    turn one step of highway-env's heading snap into a spike no passenger would feel."""
+    from scipy.signal import savgol_filter
+
+    if len(t) < SMOOTHING_WINDOW:
+        return 1.0
+    dt = float(np.median(np.diff(t)))
+
+    def rate(x: np.ndarray) -> np.ndarray:
+        return savgol_filter(x, SMOOTHING_WINDOW, 2, deriv=1, delta=dt)
+
+    yaw_rate = rate(np.unwrap(heading))
+    lon_accel = rate(speed)
+    lat_accel = speed * yaw_rate
+    lon_jerk = rate(lon_accel)
+    signals = {
+        "lon_accel": lon_accel,
+        "lat_accel": lat_accel,
+        "yaw_rate": yaw_rate,
+        "yaw_accel": rate(yaw_rate),
+        "lon_jerk": lon_jerk,
+        "jerk": np.hypot(lon_jerk, rate(lat_accel)),
+    }
+    inside = np.ones(len(t), bool)
+    for name, low, high in COMFORT_BOUNDS:
+        inside &= (signals[name] >= low) & (signals[name] <= high)
+    return float(inside.mean())
+
+
+def auroc(scores: np.ndarray, positive: np.ndarray) -> float | None:
+    """Area under the ROC curve of `scores` (higher: more alarming) for the boolean `positive`,
+    ties counted half (the Mann-Whitney U statistic); None without both classes."""
+    from scipy.stats import rankdata
+
+    n_pos, n_neg = int(positive.sum()), int((~positive).sum())
+    if n_pos == 0 or n_neg == 0:
+        return None
+    ranks = rankdata(scores)
+    return float((ranks[positive].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
+
+
+# Each signal as an alarm, higher meaning "hand over": low top-1 probability, low margin between
+# the first two plans, high normalised entropy.
+SIGNALS = {"top1": lambda s: -s[:, 1], "margin": lambda s: -s[:, 2], "entropy": lambda s: s[:, 3]}
+
+
+def signal_quality(episodes: list[dict], threshold: float, horizon: float = WARNING_HORIZON_S) -> dict:
+    """How well each confidence signal of the learned planner's answers warns of a collision or an
+    excursion off the road within `horizon` seconds, over the planning steps of top-1-alone
+    episodes: AUROC, and the fallback that switching would spend on episodes driven cleanly
+    (at the served `threshold` for the top-1 probability; for every signal, at the alarm level
+    that catches 80 % of the steps before an incident)."""
+    steps, positive, clean = [], [], []
+    for e in episodes:
+        rows = np.asarray(e["signals"], np.float64).reshape(-1, 4)  # (steps, [t, top1, margin, entropy])
+        incidents = np.array(([e["crash_time_s"]] if e["crashed"] else []) + e["offroad_starts_s"])
+        t = rows[:, :1]
+        before = (
+            ((incidents[None, :] >= t) & (incidents[None, :] - t <= horizon)).any(1)
+            if len(incidents)
+            else np.zeros(len(rows), bool)
+        )
+        steps.append(rows)
+        positive.append(before)
+        clean.append(np.full(len(rows), not incidents.size))
+    if not steps:
+        return {}
+    rows, positive, clean = np.concatenate(steps), np.concatenate(positive), np.concatenate(clean)
+    out = {
+        "horizon_s": horizon,
+        "steps": len(rows),
+        "steps_before_incident": int(positive.sum()),
+        "clean_fallback_at_threshold": float((rows[clean, 1] < threshold).mean()) if clean.any() else None,
+    }
+    for name, alarm in SIGNALS.items():
+        score = alarm(rows)
+        level = np.percentile(score[positive], 20) if positive.any() else None
+        out[name] = {
+            "auroc": auroc(score, positive),
+            "clean_fallback_at_80pct_recall": (
+                float((score[clean] >= level).mean()) if level is not None and clean.any() else None
+            ),
+        }
+    return out
 
 
 def infraction_score(e: dict) -> float:
@@ -54,6 +154,7 @@ def summarize(episodes: list[dict], reference: dict[tuple[str, int], float]) -> 
         "mean_abs_jerk": float(np.mean([e["mean_abs_jerk"] for e in episodes])),
         "mean_abs_lat_accel": float(np.mean([e["mean_abs_lat_accel"] for e in episodes])),
         "p95_abs_lat_accel": float(np.mean([e["p95_abs_lat_accel"] for e in episodes])),
+        "comfort": float(np.mean([e["comfort"] for e in episodes])),
         "fallback_rate": sum(e["fallback_steps"] for e in episodes) / steps if steps else 0.0,
         "latency_ms_p50": float(np.median(lat)) if len(lat) else None,
         "latency_ms_p95": float(np.percentile(lat, 95)) if len(lat) else None,
@@ -79,7 +180,7 @@ def recommend_threshold(study: list[dict], max_fallback: float = MAX_FALLBACK) -
 
 
 def targets(policies: dict) -> dict:
-    """Issue 12's targets, checked where the policies they compare were run."""
+    """The closed-loop targets, each checked where the policies it compares were run."""
     out = {}
     ex, orc, sw, top1, det = (
         policies.get(k) for k in ("expert", "oracle", "vadv2-switch", "vadv2", "deterministic")

@@ -85,23 +85,34 @@ def load_split(data: str | Path, split: str) -> DemoSplit:
     return DemoSplit(np.concatenate(frames), {k: np.concatenate(v) for k, v in arrays.items()})
 
 
-def _labels_chunk(vocabulary: np.ndarray, arrays: dict[str, np.ndarray]) -> np.ndarray:
+def _labels_chunk(
+    vocabulary: np.ndarray, arrays: dict[str, np.ndarray], dt: float, headway: tuple[float, ...]
+) -> np.ndarray:
     out = np.empty((len(arrays["agent_boxes"]), len(vocabulary)), dtype=bool)
     for i in range(len(out)):
-        out[i] = conflict_labels(vocabulary, *(arrays[k][i] for k in CONFLICT_KEYS), reach=MAP_AHEAD)
+        sample = (arrays[k][i] for k in CONFLICT_KEYS)
+        out[i] = conflict_labels(vocabulary, *sample, reach=MAP_AHEAD, dt=dt, headway=headway)
     return out
 
 
-def compute_labels(split: DemoSplit, vocabulary: np.ndarray, workers: int = 2) -> dict[str, np.ndarray]:
-    """Best-match index (S,) and conflict labels packed as bits (S, ceil(N/8)) for a split."""
+def compute_labels(
+    split: DemoSplit,
+    vocabulary: np.ndarray,
+    workers: int = 2,
+    dt: float = 0.5,
+    headway: tuple[float, ...] = (),
+) -> dict[str, np.ndarray]:
+    """Best-match index (S,) and conflict labels packed as bits (S, ceil(N/8)) for a split;
+    `headway` (seconds) adds closing-too-fast conflicts at waypoints `dt` apart."""
     target_index = best_match(split.arrays["trajectory"], vocabulary)
     chunks = np.array_split(np.arange(len(split)), max(workers * 8, 1))
     jobs = [{k: split.arrays[k][c] for k in CONFLICT_KEYS} for c in chunks if len(c)]
+    n = len(jobs)
     if workers > 1:
         with ProcessPoolExecutor(workers) as pool:
-            parts = list(pool.map(_labels_chunk, [vocabulary] * len(jobs), jobs))
+            parts = list(pool.map(_labels_chunk, [vocabulary] * n, jobs, [dt] * n, [headway] * n))
     else:
-        parts = [_labels_chunk(vocabulary, j) for j in jobs]
+        parts = [_labels_chunk(vocabulary, j, dt, headway) for j in jobs]
     return {"target_index": target_index, "conflict_bits": np.packbits(np.concatenate(parts), axis=1)}
 
 

@@ -68,15 +68,18 @@ def make_env(
     duration: float = 30.0,
     extra: dict | None = None,
     render_mode: str | None = None,
+    policy_frequency: int = POLICY_FREQUENCY,
 ) -> gym.Env:
     """An environment whose observation is the model's sensor: a stack of ego-centred grayscale
     frames, (history, W, H) as highway-env returns it (see `frames_to_sensor`). `scene` is one of
-    SCENES or any highway-env id; `extra` overrides its configuration."""
+    SCENES or any highway-env id; `extra` overrides its configuration. `policy_frequency` (Hz, a
+    divisor of SIM_FREQUENCY) is how often env.step returns: the closed loop re-plans at it, and
+    its frames are then 1 / policy_frequency apart rather than the sensor's 0.5 s."""
     env_id, overrides = SCENES[scene] if scene in SCENES else (scene, {})
     env_config = {
         **overrides,
         "simulation_frequency": SIM_FREQUENCY,
-        "policy_frequency": POLICY_FREQUENCY,
+        "policy_frequency": policy_frequency,
         "duration": duration,
         "observation": {
             "type": "GrayscaleObservation",
