@@ -19,7 +19,7 @@ COPY exporter ./exporter
 COPY service ./service
 # The root distribution's runtime dependencies only (fastapi, uvicorn, pydantic, onnxruntime,
 # numpy, prometheus-client, pillow); the served export comes in as package data, the only data the
-# wheel carries (the import rules keep torch out: README "Layering").
+# wheel carries (the import rules keep torch out: docs/development.md, "Layout and layering").
 # pip builds in the tree: drop its build/ copy of the package (and the model files) in the same layer.
 RUN pip install . && rm -rf build *.egg-info && useradd --system --uid 10001 --home /app vadv2
 USER vadv2
