@@ -168,7 +168,12 @@ def main(argv: list[str] | None = None, drivers: Mapping[str, Driver] | None = N
     parser.add_argument("--train-episodes", type=integer_at_least(0), default=800, help="training episodes (default 800)")
     parser.add_argument("--val-episodes", type=integer_at_least(0), default=60, help="validation episodes (default 60)")
     parser.add_argument("--test-episodes", type=integer_at_least(0), default=60, help="test episodes (default 60)")
-    parser.add_argument("--scenes", default=",".join(_default_scenes()), help="comma-separated scene families")
+    parser.add_argument(
+        "--scenes",
+        default=",".join(_default_scenes()),
+        help="comma-separated scene families (default: the seven of the shipped data; dense-2lane .. dense-5lane "
+        "add denser traffic on 2-5 lanes)",
+    )
     parser.add_argument("--duration", type=positive_number, default=30.0, help="episode length in seconds (default 30)")
     parser.add_argument("--workers", type=integer_at_least(1), default=2, help="worker processes (default 2: both cores)")
     parser.add_argument("--tiny", action="store_true", help="use the tiny test model's sensor size")
@@ -186,12 +191,12 @@ def main(argv: list[str] | None = None, drivers: Mapping[str, Driver] | None = N
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     from vadv2.contract.config import tiny_config
-    from .highway import SCENES
+    from .highway import FAMILIES
 
     scenes = args.scenes.split(",")
-    unknown = [s for s in scenes if s not in SCENES]
+    unknown = [s for s in scenes if s not in FAMILIES]
     if unknown:
-        print(f"vadv2-data: error: unknown scenes {unknown}; choose from {sorted(SCENES)}", file=sys.stderr)  # noqa: T201
+        print(f"vadv2-data: error: unknown scenes {unknown}; choose from {sorted(FAMILIES)}", file=sys.stderr)  # noqa: T201
         return 2
     config = tiny_config() if args.tiny else VADv2Config()
     collect, planner_dir = drivers[args.driver](args)

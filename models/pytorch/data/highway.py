@@ -53,6 +53,16 @@ SCENES: dict[str, tuple[str, dict]] = {
     "highway-5lane": ("highway-fast-v0", {"lanes_count": 5, "vehicles_count": 40, "vehicles_density": 1.5}),
     "highway-dense": ("highway-v0", {"lanes_count": 3, "vehicles_count": 50, "vehicles_density": 2.0}),
 }
+# Traffic denser than SCENES' on every lane count the model is meant for, where other cars crash
+# too: named for recovery rounds and closed-loop studies, outside the default rotation (which the
+# shipped data and the standard test seeds were made with).
+DENSE_SCENES: dict[str, tuple[str, dict]] = {
+    "dense-2lane": ("highway-v0", {"lanes_count": 2, "vehicles_count": 35, "vehicles_density": 2.5}),
+    "dense-3lane": ("highway-v0", {"lanes_count": 3, "vehicles_count": 50, "vehicles_density": 3.0}),
+    "dense-4lane": ("highway-v0", {"lanes_count": 4, "vehicles_count": 60, "vehicles_density": 2.5}),
+    "dense-5lane": ("highway-v0", {"lanes_count": 5, "vehicles_count": 70, "vehicles_density": 3.0}),
+}
+FAMILIES = {**SCENES, **DENSE_SCENES}
 
 
 # Set by make_env from the model and the loop: an override would change what the model sees or how
@@ -72,10 +82,10 @@ def make_env(
 ) -> gym.Env:
     """An environment whose observation is the model's sensor: a stack of ego-centred grayscale
     frames, (history, W, H) as highway-env returns it (see `frames_to_sensor`). `scene` is one of
-    SCENES or any highway-env id; `extra` overrides its configuration. `policy_frequency` (Hz, a
+    FAMILIES or any highway-env id; `extra` overrides its configuration. `policy_frequency` (Hz, a
     divisor of SIM_FREQUENCY) is how often env.step returns: the closed loop re-plans at it, and
     its frames are then 1 / policy_frequency apart rather than the sensor's 0.5 s."""
-    env_id, overrides = SCENES[scene] if scene in SCENES else (scene, {})
+    env_id, overrides = FAMILIES.get(scene, (scene, {}))
     env_config = {
         **overrides,
         "simulation_frequency": SIM_FREQUENCY,
