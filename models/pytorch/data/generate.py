@@ -227,19 +227,8 @@ def main(argv: list[str] | None = None, drivers: Mapping[str, Driver] | None = N
         print(f"vadv2-data: error: --out {out} holds data made with other {differ}; resume with the same flags or use another --out", file=sys.stderr)  # noqa: T201
         return 2
     out.mkdir(parents=True, exist_ok=True)
-    todo = [j for j in jobs if Path(j[1]).name not in manifest["shards"]]  # resumable: done shards are kept
-    log.info("%d shards (%d already done), %d workers", len(jobs), len(jobs) - len(todo), args.workers)
-    start = time.time()
-    with ProcessPoolExecutor(args.workers) as pool:
-        futures = {pool.submit(_shard_job, path, eps, config.to_dict(), args.duration, collect): (split, path) for split, path, eps in todo}
-        for done, fut in enumerate(as_completed(futures), 1):
-            split, path = futures[fut]
-            result = fut.result()
-            manifest["shards"][Path(path).name] = {"split": split, **result}
-            manifest_path.write_text(json.dumps(manifest, indent=1))
-            rate = sum(s["samples"] for s in manifest["shards"].values()) / max(time.time() - start, 1e-6)
-            log.info("[%d/%d] %s: %d samples, %d dropped (%.0f samples/s overall)", done, len(todo), Path(path).name,
-                     result["samples"], len(result["dropped"]), rate)
+    # Written before the first shard, so a run stopped half-way names its settings and resumes with
+    # the same flags; each shard also keeps the commit of the run that made it.
     manifest.update(
         {
             "command": shlex.join(["vadv2-data", *(sys.argv[1:] if argv is None else argv)]),
@@ -256,6 +245,19 @@ def main(argv: list[str] | None = None, drivers: Mapping[str, Driver] | None = N
         }
     )
     manifest_path.write_text(json.dumps(manifest, indent=1))
+    todo = [j for j in jobs if Path(j[1]).name not in manifest["shards"]]  # resumable: done shards are kept
+    log.info("%d shards (%d already done), %d workers", len(jobs), len(jobs) - len(todo), args.workers)
+    start = time.time()
+    with ProcessPoolExecutor(args.workers) as pool:
+        futures = {pool.submit(_shard_job, path, eps, config.to_dict(), args.duration, collect): (split, path) for split, path, eps in todo}
+        for done, fut in enumerate(as_completed(futures), 1):
+            split, path = futures[fut]
+            result = fut.result()
+            manifest["shards"][Path(path).name] = {"split": split, **result, "commit": manifest["commit"]}
+            manifest_path.write_text(json.dumps(manifest, indent=1))
+            rate = sum(s["samples"] for s in manifest["shards"].values()) / max(time.time() - start, 1e-6)
+            log.info("[%d/%d] %s: %d samples, %d dropped (%.0f samples/s overall)", done, len(todo), Path(path).name,
+                     result["samples"], len(result["dropped"]), rate)
     totals = {s: sum(v["samples"] for v in manifest["shards"].values() if v["split"] == s) for s in counts}
     log.info("done in %.0f s: samples %s -> %s", time.time() - start, totals, manifest_path)
     return 0
