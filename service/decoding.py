@@ -191,7 +191,15 @@ def validation_error(exc: ValidationError) -> InputError:
 def tensor_names(info: ModelInfo) -> set[str]:
     """The tensors a safetensors /plan body may carry: the JSON fields that are arrays."""
     groups = {f"{g}_{part}" for g, _ in info.groups for part in ("tokens", "mask")}
-    return groups | {"scene_tokens", "scene_mask", "images", "navi", "ego_state", "candidates"}
+    return groups | {
+        "scene_tokens",
+        "scene_mask",
+        "images",
+        "navi",
+        "ego_state",
+        "candidates",
+        "previous_plan",
+    }
 
 
 def decode_plan_body(

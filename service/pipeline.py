@@ -1,6 +1,6 @@
-"""The request pipeline's paired verbs: decode a request into a PlanJob, collate jobs into a batch,
-run the graphs, and encode each job's response. Plain functions over plain data, so each is
-testable without a server."""
+"""The request pipeline's paired verbs: decode a request into a PlanJob, collate jobs into a batch
+and run the graphs (here), and encode each job's response (`response.py`). Plain functions over
+plain data, so each is testable without a server."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from vadv2.contract.conflict import MAP_AHEAD, perceived_conflicts
+from vadv2.contract.consistency import MAX_PREVIOUS_POINTS
 from vadv2.contract.features import InputError
 
 from .engine import Engine, ModelInfo
@@ -21,9 +21,7 @@ from .protocol import (
     MAX_INPUT_ABS,
     MAX_TOKENS_PER_GROUP,
     B64Tensor,
-    Confidence,
     PlanOptions,
-    PlanResponse,
 )
 from .settings import Settings
 from .tensors import from_image, from_json_value
@@ -45,6 +43,8 @@ class PlanJob:
     deadline: float  # time.monotonic() after which the job is not run
     decode_ms: float = 0.0
     timings: dict[str, float] = field(default_factory=dict)
+    previous_plan: np.ndarray | None = None  # (M, 3) float32 rows of (t s from now, x, y), ego frame
+    consistency_weight: float = 0.0
 
     @property
     def num_candidates(self) -> int:
@@ -226,6 +226,16 @@ def decode(
             )
         if np.abs(candidates).max(initial=0) > MAX_COORD_M:
             raise InputError("candidates", f"coordinates beyond +-{MAX_COORD_M} m")
+    previous = arrays.get("previous_plan", getattr(req, "previous_plan", None))
+    if previous is not None:
+        previous = parse_array("previous_plan", previous, "float32", 2)
+        if previous.shape[1:] != (3,) or not 0 < len(previous) <= MAX_PREVIOUS_POINTS:
+            raise InputError(
+                "previous_plan",
+                f"expected (M, 3) rows of t, x, y with 1 <= M <= {MAX_PREVIOUS_POINTS}, got {list(previous.shape)}",
+            )
+        if np.abs(previous).max() > MAX_COORD_M:
+            raise InputError("previous_plan", f"values beyond +-{MAX_COORD_M} (seconds and metres)")
     deadline_ms = req.deadline_ms or settings.deadline_ms
     return PlanJob(
         request_id=req.request_id or uuid.uuid4().hex,
@@ -241,6 +251,8 @@ def decode(
         arrival=arrival,
         deadline=arrival + deadline_ms / 1000.0,
         decode_ms=(time.perf_counter() - start) * 1000.0,
+        previous_plan=previous,
+        consistency_weight=req.consistency_weight or 0.0,
     )
 
 
@@ -295,90 +307,3 @@ def run_batch(engine: Engine, jobs: list[PlanJob]) -> list[dict[str, np.ndarray]
         )
         rows.append({**perception.get(id(job), {}), **{k: v[i] for k, v in result.items()}})
     return rows
-
-
-# ---------------------------------------------------------------------------------------- encode
-
-
-def confidence_of(probs: np.ndarray) -> Confidence:
-    """probs: (N + K,) one distribution."""
-    top2 = np.partition(probs, -2)[-2:] if len(probs) > 1 else np.array([0.0, probs[0]])
-    # p log p -> 0 as p -> 0: a zero probability meets log(tiny) and adds 0. One pass, no mask:
-    # the first numpy calls after a planner run are the slow ones (cold caches), so fewer pay.
-    # The log in float64, so the sum accumulates in float64 (float32 put a uniform distribution's
-    # normalised entropy above 1 at N = 16384).
-    entropy = -float(probs @ np.log(np.maximum(probs, np.finfo(probs.dtype).tiny), dtype=np.float64))
-    return Confidence(
-        top1=float(top2[1]),
-        margin=float(top2[1] - top2[0]),
-        normalized_entropy=entropy / math.log(len(probs)) if len(probs) > 1 else 0.0,
-    )
-
-
-def encode(job: PlanJob, row: dict[str, np.ndarray], info: ModelInfo, started: float) -> PlanResponse:
-    """One job's outputs -> its response. `started` is when its batch began (end of queueing).
-    The response is built as plain data and validated into PlanResponse in one call: ~40 nested
-    model constructions cost 3x as much, and this runs on the event loop once per plan."""
-    t0 = time.perf_counter()
-    vocab_probs, cand_probs = row["probabilities"], row["candidate_probabilities"]
-    probs = np.concatenate([vocab_probs, cand_probs]) if len(cand_probs) else vocab_probs  # (N + K,)
-    n = len(vocab_probs)
-    ranked_probs, report = probs, None
-    if job.rule_filter:
-        everything = np.concatenate([info.vocabulary, job.candidates])  # (N + K, T, 2)
-        conflict = perceived_conflicts(everything, row, reach=MAP_AHEAD)
-        kept = int((~conflict).sum())
-        report = {"dropped": int(conflict.sum()), "kept": kept, "all_conflicting": kept == 0}
-        if kept:
-            ranked_probs = np.where(conflict, -1.0, probs)  # conflicting entries rank below every real one
-    k = min(job.top_k, report["kept"] if report is not None and report["kept"] else len(probs))
-    top = np.argpartition(-ranked_probs, k - 1)[:k]
-    top = top[np.argsort(-ranked_probs[top], kind="stable")]
-    steps = info.steps
-    ranked = []
-    for rank, idx in enumerate(top.tolist(), 1):
-        is_vocab = idx < n
-        traj = info.vocabulary[idx] if is_vocab else job.candidates[idx - n]
-        ranked.append(
-            {
-                "rank": rank,
-                "source": "vocabulary" if is_vocab else "candidate",
-                "index": idx if is_vocab else idx - n,
-                "probability": float(probs[idx]),
-                "waypoints": [
-                    {"t": t, "x": x, "y": y} for t, (x, y) in zip(steps, traj.tolist(), strict=True)
-                ],
-            }
-        )
-    # Confidence is the model's, over the unfiltered distribution (the paper's switching signal).
-    conf = confidence_of(probs)
-    learned = conf.top1 >= job.threshold
-    reason = f"top-1 probability {conf.top1:.4f} {'>=' if learned else '<'} threshold {job.threshold:.4f}"
-    if report is not None and report["all_conflicting"]:
-        learned, reason = False, "every trajectory conflicts with the predicted agents or lanes"
-    encode_ms = (time.perf_counter() - t0) * 1000.0
-    now = time.monotonic()
-    return PlanResponse.model_validate(
-        {
-            "request_id": job.request_id,
-            "trajectories": ranked,
-            "confidence": conf,
-            "decision": {
-                "use": "learned" if learned else "fallback",
-                "threshold": job.threshold,
-                "reason": reason,
-            },
-            "model": {"name": info.name, "version": info.version, "checksum": info.checksum},
-            "timings": {
-                "queue_ms": max((started - job.arrival) * 1000.0 - job.decode_ms, 0.0),
-                "decode_ms": job.decode_ms,
-                "encoder_ms": job.timings.get("encoder_ms", 0.0),
-                "planner_ms": job.timings.get("planner_ms", 0.0),
-                "encode_ms": encode_ms,
-                "total_ms": (now - job.arrival) * 1000.0,
-                "batch_size": int(job.timings.get("batch_size", 1)),
-            },
-            "distribution": vocab_probs.tolist() if job.return_distribution else None,
-            "rule_filter": report,
-        }
-    )

@@ -24,6 +24,7 @@ MAX_TOKENS_PER_GROUP = 1024
 MAX_INPUT_ABS = 1e4  # scene tokens and ego state: layer-normalised features and SI units, far below this
 MAX_COORD_M = 1000.0  # candidate trajectory coordinates
 REQUEST_ID_MAX = 128  # characters, the body's request_id and the X-Request-ID header alike
+MAX_CONSISTENCY_WEIGHT = 100.0  # per metre: beyond it every plan but the previous one is ruled out
 
 # Strict: a JSON number (int or float), never a bool or a numeric string; an integer literal too
 # large for a float is refused as "not a valid number" instead of overflowing later.
@@ -59,6 +60,7 @@ class B64Tensor(Request):
 Tokens = Annotated[list[list[Number]] | B64Tensor, Field(description="(M, D) float32 scene tokens")]
 Mask = Annotated[list[Flag] | B64Tensor, Field(description="(M,) bool, True = real token")]
 Trajectories = Annotated[list[list[list[Number]]] | B64Tensor, Field(description="(K, T, 2) metres")]
+PreviousPlan = Annotated[list[list[Number]] | B64Tensor, Field(description="(M, 3) rows of t s, x m, y m")]
 ImageStack = Annotated[
     list[list[list[Pixel]]] | B64Tensor | list[str],
     Field(description="a (history, H, W) uint8 array, or one base64 PNG/JPEG per frame, oldest first"),
@@ -87,6 +89,13 @@ class PlanOptions(Request):
     request_id: str | None = Field(
         None, max_length=REQUEST_ID_MAX, description="echoed in the response and logs; generated when absent"
     )
+    consistency_weight: Number | None = Field(
+        None,
+        ge=0,
+        le=MAX_CONSISTENCY_WEIGHT,
+        description="per metre: rank by p * exp(-weight * d), d the mean distance to previous_plan at its times "
+        "(0 or absent: by p alone); probabilities and the confidence stay the model's",
+    )
 
 
 class SceneGroupInput(Request):
@@ -103,6 +112,11 @@ class PlanInputs(PlanOptions):
     )
     candidates: Trajectories | None = Field(
         None, description="(K, T, 2) extra trajectories to score beside the vocabulary"
+    )
+    previous_plan: PreviousPlan | None = Field(
+        None,
+        description="(M, 3) rows of t (s from now), x, y (m, the current ego frame): the plan being driven, "
+        "for consistency_weight",
     )
 
 

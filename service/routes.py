@@ -12,8 +12,8 @@ from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
 from .decoding import SAFETENSORS, decode_plan_body
 from .errors import ServiceError, error_response
-from .pipeline import encode
 from .protocol import GroupSpec, Health, ModelSummary, PlanResponse
+from .response import encode
 from .state import StateDep
 
 log = logging.getLogger("vadv2.service")

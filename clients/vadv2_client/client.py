@@ -135,9 +135,13 @@ def build_plan_body(
     deadline_ms: float | None = None,
     request_id: str | None = None,
     rule_filter: bool = False,
+    previous_plan: np.ndarray | None = None,
+    consistency_weight: float | None = None,
     binary: bool = True,
 ) -> _Call:
-    """The /plan body for an encoded scene (group -> tokens (M, D) or (tokens, mask)) or images."""
+    """The /plan body for an encoded scene (group -> tokens (M, D) or (tokens, mask)) or images.
+    previous_plan: (M, 3) rows of (t s from now, x, y) in the current ego frame, the plan being
+    driven; with consistency_weight (per metre) the server prefers trajectories close to it."""
     options = {
         "top_k": top_k,
         "return_distribution": return_distribution,
@@ -145,6 +149,7 @@ def build_plan_body(
         "deadline_ms": deadline_ms,
         "request_id": request_id,
         "rule_filter": rule_filter or None,
+        "consistency_weight": consistency_weight,
     }
     options = {k: v for k, v in options.items() if v is not None}
     arrays: dict[str, np.ndarray] = {}
@@ -153,8 +158,9 @@ def build_plan_body(
         arrays[f"{name}_tokens"] = np.asarray(tokens, np.float32)
         if mask is not None:
             arrays[f"{name}_mask"] = np.asarray(mask, bool)
-    if candidates is not None:
-        arrays["candidates"] = np.asarray(candidates, np.float32)
+    for name, value in (("candidates", candidates), ("previous_plan", previous_plan)):
+        if value is not None:
+            arrays[name] = np.asarray(value, np.float32)
     image_payload = None if images is None else _image_payload(images)
     if binary and (image_payload is None or isinstance(image_payload, np.ndarray)):
         if isinstance(image_payload, np.ndarray):
@@ -180,8 +186,9 @@ def build_plan_body(
             }
             for g in groups
         }
-    if "candidates" in arrays:
-        body["candidates"] = to_base64(arrays["candidates"])
+    for name in ("candidates", "previous_plan"):
+        if name in arrays:
+            body[name] = to_base64(arrays[name])
     if image_payload is not None:
         body["images"] = to_base64(image_payload) if isinstance(image_payload, np.ndarray) else image_payload
     return _Call(json.dumps(body).encode(), {"content-type": "application/json"})

@@ -21,7 +21,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from vadv2.contract.arguments import integer_at_least, positive_number, probabilities, probability
+from vadv2.contract.arguments import (
+    integer_at_least,
+    non_negative_number,
+    positive_number,
+    probabilities,
+    probability,
+)
 from vadv2.contract.config import VADv2Config
 from vadv2.contract.features import FeatureSpec
 from vadv2.models.checkpoint import CheckpointError, load_checkpoint
@@ -261,6 +267,13 @@ def main(argv: list[str] | None = None) -> int:
         default=PLAN_RATES[0],
         help="how often every policy re-plans: 2 (the data's rate, one plan per waypoint) or 10 (every "
         "simulation step, as a planner on a car runs); the sensor's frames stay 0.5 s apart (default 2)",
+    )
+    cl.add_argument(
+        "--consistency",
+        type=non_negative_number,
+        default=0.0,
+        help="the VADv2 policies send the plan they are following and this consistency_weight (per metre): the "
+        "service prefers trajectories close to it (default 0: every plan chosen afresh)",
     )
     cl.add_argument(
         "--threshold", type=probability, help="confidence threshold of vadv2-switch (default: the service's)"

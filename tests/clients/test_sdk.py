@@ -72,6 +72,22 @@ def test_masks_candidates_and_threshold(live_server):
         assert not strict.use_learned and strict.learned_trajectory() is None
 
 
+@pytest.mark.parametrize("binary", [True, False])
+def test_a_heavy_consistency_weight_holds_to_the_previous_plan(live_server, binary):
+    with PlannerClient(live_server.url, binary=binary) as client:
+        info = client.model_info(vocabulary=True)
+        vocab = np.asarray(info["vocabulary"], np.float32)
+        s = scene(info, 3)
+        free = client.plan(s, EGO, top_k=3)
+        held = int(free.indices[2])  # the plan being driven: the model's third choice, at its own times
+        previous = np.column_stack([free.times, vocab[held]])  # (6, 3) rows of t, x, y
+        plan = client.plan(s, EGO, top_k=3, previous_plan=previous, consistency_weight=100.0)
+        assert int(plan.indices[0]) == held
+        assert plan.confidence.top1 == pytest.approx(free.confidence.top1)  # the confidence stays the model's
+        off = client.plan(s, EGO, top_k=3, previous_plan=previous, consistency_weight=0.0)
+        np.testing.assert_array_equal(off.indices, free.indices)
+
+
 def test_images_from_array_and_png_files(live_server, tmp_path):
     from PIL import Image
 

@@ -394,3 +394,22 @@ def test_recovery_data_is_collected_at_the_datas_rate():
     settings = LoopSettings(4.0, {}, None, None, 1, plan_hz=10)
     with pytest.raises(ValueError, match="2 Hz"):
         run_episode("dart", 0.0, "highway-2lane", 0, settings, VADv2Config(), labeller=lambda *a: None)
+
+
+def test_the_plan_being_followed_is_sent_in_the_current_ego_frame():
+    from vadv2.evaluation.closed_loop.episode import _consistency
+
+    env, ego = _ego_on_empty_road(20.0)
+    assert _consistency(ego, 1.0) == {}  # the rule-based planner drives: nothing to hold to
+    straight = np.stack([20.0 * 0.5 * np.arange(1, 7), np.zeros(6)], -1).astype(np.float32)
+    ego.follow(control.plan_to_world(straight, ego.position, ego.heading, 0.5))
+    env.unwrapped.enable_auto_render = False
+    env.step(None)  # 0.5 s along the plan
+    sent = _consistency(ego, 2.0)
+    rows = sent["previous_plan"]
+    assert sent["consistency_weight"] == 2.0 and rows.shape == (5, 3)
+    np.testing.assert_allclose(rows[:, 0], [0.5, 1.0, 1.5, 2.0, 2.5], atol=1e-6)
+    np.testing.assert_allclose(rows[:, 1], 20.0 * rows[:, 0], atol=0.3)  # still ahead at the plan's speed
+    np.testing.assert_allclose(rows[:, 2], 0.0, atol=0.05)
+    assert _consistency(ego, 0.0) == {}
+    env.close()

@@ -19,8 +19,9 @@ from vadv2.contract.features import FeatureSpec, InputError
 from vadv2.contract.manifest import Manifest
 from vadv2.service.decoding import SAFETENSORS, decode_plan_body
 from vadv2.service.engine import ModelInfo
-from vadv2.service.pipeline import PlanJob, confidence_of, decode, encode
+from vadv2.service.pipeline import PlanJob, decode
 from vadv2.service.protocol import ImagePlanRequest, PlanRequest, ScenePlanRequest
+from vadv2.service.response import confidence_of, encode
 from vadv2.service.settings import Settings
 
 CONFIG = tiny_config()
@@ -191,6 +192,9 @@ def grouped(**groups) -> dict:
         ({"candidates": np.zeros((2, 5, 2)).tolist()}, "candidates", "expected shape (K, 6, 2) with K <= 256, got [2, 5, 2]"),
         ({"candidates": to_base64(np.zeros((T, 2), np.float32))}, "candidates", "expected 3 dimensions, got shape [6, 2]"),
         ({"candidates": np.full((1, T, 2), 2000.0).tolist()}, "candidates", "coordinates beyond +-1000"),
+        ({"previous_plan": np.zeros((3, 2)).tolist()}, "previous_plan", "expected (M, 3) rows of t, x, y with 1 <= M <= 64, got [3, 2]"),
+        ({"previous_plan": np.full((2, 3), 5000.0).tolist()}, "previous_plan", "values beyond +-1000"),
+        ({"previous_plan": [[0.5, 1.0, float("nan")]]}, "previous_plan", "contains NaN or Inf"),
         ({"top_k": 65}, "top_k", "must be between 1 and 64"),
         ({"confidence_threshold": 0.9}, "confidence_threshold", "within the server's range [0.0, 0.5]"),
         ({"navi": "fly"}, "navi", "unknown navigation command 'fly'"),
@@ -332,6 +336,27 @@ def test_encode_threshold_is_inclusive(info, settings):
     vocab[0] = 0.25
     resp = encode(job, outputs(vocab, []), info, started=50.0)
     assert resp.confidence.top1 == 0.25 and resp.decision.use == "learned"
+
+
+def test_encode_holds_to_the_previous_plan_by_the_consistency_weight(info, settings):
+    # The tiny vocabulary is a ladder of speeds (entry i: 30 i / 63 m/s, y = speed / 10); the plan
+    # being driven is entry 40's, and the model prefers entry 7 (0.3) to entry 40 (0.1).
+    vocab, _ = peaked()
+    vocab[40] = vocab[2]
+    vocab[2] = vocab[3]
+    t = np.arange(1, T) * CONFIG.dt
+    previous = np.column_stack([t, 30.0 * 40 / 63 * t, np.full_like(t, 30.0 * 40 / 63 / 10)]).tolist()
+    ranks = {}
+    for weight in (None, 0.01, 5.0):
+        job = scene_job(info, settings, previous_plan=previous, consistency_weight=weight, top_k=2)
+        resp = encode(job, outputs(vocab, []), info, started=50.0)
+        ranks[weight] = [tr.index for tr in resp.trajectories]
+        # The probabilities and the confidence stay the model's, whatever the ranking.
+        assert resp.confidence.top1 == pytest.approx(0.3) and resp.trajectories[
+            0
+        ].probability == pytest.approx(vocab[ranks[weight][0]])
+    assert ranks[None][0] == 7 and ranks[0.01][0] == 7  # 0.01 x 23.6 m < log(0.3 / 0.1)
+    assert ranks[5.0][0] == 40
 
 
 def test_encode_top_k_beyond_n_plus_k_returns_everything_once(info, tmp_path):

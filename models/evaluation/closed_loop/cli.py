@@ -109,7 +109,9 @@ def run(args) -> int:
                 file=sys.stderr,
             )
             return 2
-    settings = LoopSettings(args.duration, env_config, source, args.baseline, args.threads, args.plan_hz)
+    settings = LoopSettings(
+        args.duration, env_config, source, args.baseline, args.threads, args.plan_hz, args.consistency
+    )
     base = SEED_BASE[args.split] if args.seed is None else args.seed
     seeds = [(scenes[i % len(scenes)], base + i) for i in range(args.episodes)]
     named = list(dict.fromkeys(["expert", *policies]))  # the expert is every route's reference
@@ -154,6 +156,7 @@ def run(args) -> int:
         "env_config": env_config,
         "duration_s": args.duration,
         "plan_hz": args.plan_hz,
+        "consistency_weight": args.consistency,
         "planner": str(source),
         "baseline": args.baseline,
         "threshold": threshold,

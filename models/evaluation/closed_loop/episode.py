@@ -93,6 +93,7 @@ class LoopSettings:
     baseline: str | None
     threads: int
     plan_hz: int = 2
+    consistency: float = 0.0  # the learned planner's consistency_weight (per metre); 0: off
 
 
 _PLANNERS: dict[str, object] = {}
@@ -178,6 +179,7 @@ def run_episode(
                 0,  # 0: follow_lane
                 threshold if policy == "vadv2-switch" else 0.0,
                 policy == "vadv2-filter",
+                **_consistency(ego, settings.consistency) if policy != "deterministic" else {},
             )
             latency_ms = (time.perf_counter() - start) * 1000.0
             c = plan.confidence
@@ -222,6 +224,25 @@ def run_episode(
         signals=[[round(float(x), 4) for x in row] for row in signals],
         offroad_starts_s=ego.offroad_starts,
     )
+
+
+def _consistency(ego, weight: float) -> dict:
+    """The plan the ego is following, as the rest of it lies ahead in the current ego frame
+    ((M, 3) rows of t s from now, x, y), with the weight to hold to it; nothing while the
+    rule-based planner drives or with no weight."""
+    from vadv2.models.data.highway import to_ego
+
+    if weight <= 0 or ego.plan is None:
+        return {}
+    elapsed = ego.clock - ego.plan_start
+    ahead = ego.plan[ego.plan[:, 0] > elapsed + 1e-6]  # (M, 3) world rows (t, x, y) still to come
+    if not len(ahead):
+        return {}
+    xy = to_ego(ahead[:, 1:], np.asarray(ego.position, np.float64), float(ego.heading))
+    return {
+        "previous_plan": np.column_stack([ahead[:, 0] - elapsed, xy]).astype(np.float32),
+        "consistency_weight": weight,
+    }
 
 
 def _crash_partner(env, ego) -> list[float] | None:

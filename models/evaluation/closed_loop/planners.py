@@ -42,7 +42,7 @@ class ServicePlanner:
 
         self.client = PlannerClient(url, timeout=30.0)
 
-    def plan(self, images, ego_state, navi, threshold: float, rule_filter: bool) -> Plan:
+    def plan(self, images, ego_state, navi, threshold: float, rule_filter: bool, **consistency) -> Plan:
         return self.client.plan_images(
             images,
             [float(v) for v in ego_state],
@@ -50,6 +50,7 @@ class ServicePlanner:
             top_k=TOP_K,
             confidence_threshold=threshold,
             rule_filter=rule_filter,
+            **consistency,
         )
 
 
@@ -64,9 +65,19 @@ class ModelDirPlanner:
         self.engine = Engine(Path(model_dir), threads)
         self.engine.warm_up(1)
 
-    def plan(self, images, ego_state, navi, threshold: float, rule_filter: bool) -> Plan:
-        from vadv2.service.pipeline import decode, encode, run_batch
+    def plan(
+        self,
+        images,
+        ego_state,
+        navi,
+        threshold: float,
+        rule_filter: bool,
+        previous_plan=None,
+        consistency_weight=None,
+    ) -> Plan:
+        from vadv2.service.pipeline import decode, run_batch
         from vadv2.service.protocol import PlanRequest
+        from vadv2.service.response import encode
 
         req = PlanRequest(
             navi=navi,
@@ -74,8 +85,10 @@ class ModelDirPlanner:
             top_k=TOP_K,
             confidence_threshold=threshold,
             rule_filter=rule_filter,
+            consistency_weight=consistency_weight,
         )
-        job = decode(req, {"images": images}, self.engine.info, self.settings, time.monotonic())
+        arrays = {"images": images, **({"previous_plan": previous_plan} if previous_plan is not None else {})}
+        job = decode(req, arrays, self.engine.info, self.settings, time.monotonic())
         row = run_batch(self.engine, [job])[0]
         return Plan.from_response(encode(job, row, self.engine.info, time.monotonic()).model_dump())
 

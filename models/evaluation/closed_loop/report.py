@@ -78,7 +78,12 @@ def markdown(report: dict) -> str:
 
     pols = report["policies"]
     lines = [
-        f"Planning at {report.get('plan_hz', 2)} Hz.",
+        f"Planning at {report.get('plan_hz', 2)} Hz"
+        + (
+            f", consistency weight {report['consistency_weight']:g} per metre."
+            if report.get("consistency_weight")
+            else "."
+        ),
         "",
         "| policy | episodes | " + " | ".join(label for _, label, _ in ROWS) + " |",
         "| --- | --- |" + " --- |" * len(ROWS),
