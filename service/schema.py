@@ -3,6 +3,8 @@ limits written in, so that what the schema allows is what the server accepts (sc
 
 from __future__ import annotations
 
+from vadv2.contract.consistency import MAX_PREVIOUS_POINTS
+
 from .protocol import MAX_COORD_M, MAX_INPUT_ABS, MAX_TOKENS_PER_GROUP
 
 
@@ -79,6 +81,10 @@ def served_schema(
         "anyOf": [{"type": "array", "maxItems": max_candidates, "items": trajectory}, b64, {"type": "null"}],
         "description": f"(K, {num_waypoints}, 2) extra trajectories, K <= {max_candidates}",
     }
+    previous_plan = {
+        "anyOf": [_matrix((1, MAX_PREVIOUS_POINTS), 3, _number(MAX_COORD_M)), b64, {"type": "null"}],
+        "description": "(M, 3) rows of t (s from now), x, y (m, the current ego frame): the plan being driven",
+    }
     history, height, width = image_shape
     pixel = {"type": "integer", "minimum": 0, "maximum": 255}
     frames = {
@@ -101,6 +107,7 @@ def served_schema(
         threshold["minimum"], threshold["maximum"] = threshold_range
         if name != "PlanRequest":
             props["navi"], props["ego_state"], props["candidates"] = navi, ego, candidates
+            props["previous_plan"] = previous_plan
     scene = components["ScenePlanRequest"]["properties"]
     scene["scene"] = {
         "anyOf": [

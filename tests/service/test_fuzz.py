@@ -43,8 +43,9 @@ def consistent(body: dict, info: dict) -> None:
         body["scene_tokens"] = [[0.0] * d] * total
     if isinstance(body.get("scene_mask"), dict):
         body["scene_mask"] = [True] * total
-    if isinstance(body.get("candidates"), dict):
-        body.pop("candidates")
+    for name in ("candidates", "previous_plan"):
+        if isinstance(body.get(name), dict):
+            body.pop(name)
     images = body.get("images")
     if isinstance(images, dict):
         body["images"] = np.zeros(shape, int).tolist()
