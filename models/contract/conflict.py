@@ -51,9 +51,11 @@ def _contacts(
     agent_boxes: np.ndarray,
     agent_future: np.ndarray,
     agent_future_valid: np.ndarray,
+    ego_headings: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The (trajectory, waypoint, agent) index triples, three (C,) arrays, where the ego box
-    overlaps an agent's box at the same time. Shapes as in `collides`."""
+    overlaps an agent's box at the same time. Shapes as in `collides`; `ego_headings` (N, T)
+    default to the trajectories' own."""
     none = (np.zeros(0, int),) * 3
     if len(agent_boxes) == 0:
         return none
@@ -65,7 +67,7 @@ def _contacts(
     n, t, a = np.nonzero((d2 <= reach**2) & agent_future_valid.T[None])
     if len(n) == 0:
         return none
-    ego_h = trajectory_headings(trajectories)  # (N, T)
+    ego_h = trajectory_headings(trajectories) if ego_headings is None else ego_headings  # (N, T)
     agent_h = np.arctan2(agent_boxes[:, 5], agent_boxes[:, 4])  # (A,)
     hit = boxes_overlap(
         trajectories[n, t],
@@ -123,8 +125,9 @@ def closes_too_fast(
     agent_v = np.diff(agent_future, axis=1, prepend=0.0) / dt  # (A, T, 2)
     ego_h = trajectory_headings(trajectories)  # (N, T)
     for tau in headway:
+        # The boxes keep their headings at each waypoint while projected.
         n, t, a = _contacts(
-            trajectories + ego_v * tau, agent_boxes, agent_future + agent_v * tau, agent_future_valid
+            trajectories + ego_v * tau, agent_boxes, agent_future + agent_v * tau, agent_future_valid, ego_h
         )
         if len(n) == 0:
             continue

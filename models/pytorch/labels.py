@@ -14,6 +14,7 @@ import numpy as np
 import torch.distributed as dist
 
 from vadv2.contract.config import VADv2Config
+from vadv2.contract.conflict import LANE_CHANGE_Y
 
 from .data.dataset import DemoSplit, compute_labels
 from .vocabulary import (
@@ -63,7 +64,12 @@ def prepare_vocabulary(args, config: VADv2Config, train: DemoSplit, out: Path) -
 def prepare_labels(
     split: DemoSplit, vocab: np.ndarray, config: VADv2Config, path: Path, workers: int
 ) -> dict[str, np.ndarray]:
-    headway = np.asarray(config.conflict_headway_s, np.float64).tobytes()
+    # Headway labels also depend on the waypoint spacing and the lane-change rule.
+    headway = (
+        np.asarray([*config.conflict_headway_s, config.dt, LANE_CHANGE_Y], np.float64).tobytes()
+        if config.conflict_headway_s
+        else b""
+    )
     key = hashlib.sha256(vocab.tobytes() + split.arrays["trajectory"].tobytes() + headway).hexdigest()[:16]
     if path.exists():
         with np.load(path) as cached:

@@ -334,6 +334,15 @@ def test_planning_at_10_hz_replans_every_simulation_step(tiny_model_dir, tmp_pat
     assert times[2, "vadv2"] == pytest.approx(np.arange(start, 4, 0.5))
 
 
+def test_the_sensor_sees_frames_half_a_second_apart_at_either_rate():
+    from vadv2.evaluation.closed_loop.episode import sensor_stack
+
+    frames = [np.full((2, 3), i, np.uint8) for i in range(20)]  # frame i: loop step i
+    assert sensor_stack(frames, 4, 1)[:, 0, 0].tolist() == [16, 17, 18, 19]  # 2 Hz: every step
+    assert sensor_stack(frames, 4, 5)[:, 0, 0].tolist() == [4, 9, 14, 19]  # 10 Hz: every fifth
+    assert sensor_stack(frames[:16], 4, 5)[:, 0, 0].tolist() == [0, 5, 10, 15]  # the first full stack
+
+
 def test_recovery_data_is_collected_at_the_datas_rate():
     from vadv2.evaluation.closed_loop.episode import LoopSettings, run_episode
 

@@ -174,7 +174,7 @@ def run_episode(
         if planner is not None and ego.scoring:
             start = time.perf_counter()
             plan = planner.plan(
-                np.stack(frames[-1 - (config.image_history - 1) * stride :: stride]),  # (history, H, W)
+                sensor_stack(frames, config.image_history, stride),
                 hw.ego_state(ego),
                 0,  # 0: follow_lane
                 threshold if policy == "vadv2-switch" else 0.0,
@@ -224,6 +224,12 @@ def run_episode(
         signals=[[round(float(x), 4) for x in row] for row in signals],
         offroad_starts_s=ego.offroad_starts,
     )
+
+
+def sensor_stack(frames: list[np.ndarray], history: int, stride: int) -> np.ndarray:
+    """The sensor's (history, H, W) stack from the loop's frames, one per loop step: every
+    `stride`-th frame back from the newest, oldest first (0.5 s apart at any planning rate)."""
+    return np.stack(frames[-1 - (history - 1) * stride :: stride])
 
 
 def _consistency(ego, weight: float) -> dict:

@@ -18,7 +18,9 @@ COMFORT_BOUNDS = (
     ("lon_jerk", -4.13, 4.13),
     ("jerk", 0.0, 8.37),
 )
-SMOOTHING_WINDOW = 5  # samples (0.5 s at the 10 Hz simulation): Savitzky-Golay, as nuPlan filters
+# Savitzky-Golay windows in 0.1 s samples, as NAVSIM's comfort metrics filter nuPlan's signals:
+# 8 for acceleration, 15 for jerk and the yaw rate and acceleration.
+ACCEL_WINDOW, JERK_WINDOW = 8, 15
 WARNING_HORIZON_S = 3.0  # a planning step is "before an incident" when one follows within this
 
 
@@ -34,28 +36,29 @@ def wilson(successes: int, n: int, z: float = 1.96) -> list[float]:
 
 def comfort_score(t: np.ndarray, speed: np.ndarray, heading: np.ndarray) -> float:
     """Share of the trace's samples (t, speed, heading: (S,) each) inside every COMFORT_BOUNDS
-    bound. Derivatives are Savitzky-Golay filtered, as nuPlan's are: differenced 0.1 s samples
-    turn one step of highway-env's heading snap into a spike no passenger would feel."""
+    bound. Derivatives are Savitzky-Golay filtered with NAVSIM's windows: differenced 0.1 s
+    samples turn one step of highway-env's heading snap into a spike no passenger would feel.
+    (nuPlan scores a whole run pass/fail; the share says how far from passing it is.)"""
     from scipy.signal import savgol_filter
 
-    if len(t) < SMOOTHING_WINDOW:
+    if len(t) < JERK_WINDOW:
         return 1.0
     dt = float(np.median(np.diff(t)))
 
-    def rate(x: np.ndarray) -> np.ndarray:
-        return savgol_filter(x, SMOOTHING_WINDOW, 2, deriv=1, delta=dt)
+    def rate(x: np.ndarray, window: int) -> np.ndarray:
+        return savgol_filter(x, window, 2, deriv=1, delta=dt)
 
-    yaw_rate = rate(np.unwrap(heading))
-    lon_accel = rate(speed)
+    yaw_rate = rate(np.unwrap(heading), JERK_WINDOW)
+    lon_accel = rate(speed, ACCEL_WINDOW)
     lat_accel = speed * yaw_rate
-    lon_jerk = rate(lon_accel)
+    lon_jerk = rate(lon_accel, JERK_WINDOW)
     signals = {
         "lon_accel": lon_accel,
         "lat_accel": lat_accel,
         "yaw_rate": yaw_rate,
-        "yaw_accel": rate(yaw_rate),
+        "yaw_accel": rate(yaw_rate, JERK_WINDOW),
         "lon_jerk": lon_jerk,
-        "jerk": np.hypot(lon_jerk, rate(lat_accel)),
+        "jerk": np.hypot(lon_jerk, rate(lat_accel, JERK_WINDOW)),
     }
     inside = np.ones(len(t), bool)
     for name, low, high in COMFORT_BOUNDS:

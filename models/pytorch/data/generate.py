@@ -218,8 +218,11 @@ def main(argv: list[str] | None = None, drivers: Mapping[str, Driver] | None = N
     sensor = {k: config.to_dict()[k] for k in ("image_history", "image_height", "image_width", "image_scale", "num_waypoints", "dt", "map_points")}
     manifest_path = out / "manifest.json"
     manifest = json.loads(manifest_path.read_text()) if manifest_path.exists() else {"shards": {}}
-    made = {k: manifest.get(k) for k in ("config", "scenes", "driver", "seed_offset")}
-    asked = {"config": sensor, "scenes": scenes, "driver": args.driver, "seed_offset": args.seed_offset}
+    asked = {
+        "config": sensor, "scenes": scenes, "driver": args.driver, "seed_offset": args.seed_offset,
+        "duration_s": args.duration, "planner_dir": planner_dir, "split_seed_base": SPLIT_SEED_BASE,
+    }  # fmt: skip
+    made = {k: manifest.get(k) for k in asked}
     if manifest["shards"] and made != asked:
         # Resuming keeps the shards already made: with other settings the folder would mix two
         # data sets under one manifest (tiny shards listed as full-size ones).
