@@ -144,6 +144,8 @@ def source_commit(path: Path) -> str | None:
         return subprocess.run(["git", "-C", str(path), *args], capture_output=True, text=True, check=True).stdout.strip()
 
     try:
+        # An untracked folder inside a checkout (a planner exported into runs/) is not that commit's.
+        git("ls-files", "--error-unmatch", ".")
         head = git("rev-parse", "HEAD")
         dirty = git("status", "--porcelain", "--untracked-files=no")
     except (OSError, subprocess.CalledProcessError):
