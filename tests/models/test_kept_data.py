@@ -33,7 +33,8 @@ def test_every_shard_is_its_manifests_bytes_and_provenance(part):
     for name, shard in kept.items():
         assert hashlib.sha256((DATA / part / name).read_bytes()).hexdigest() == shard["sha256"], name
     assert m["command"].startswith(f"vadv2-data --out models/data/{part} ")
-    assert m["commit"] and (m["planner_commit"] or m["planner_dir"] is None)
+    # Who drove: no planner (expert, DART), or one whose commit or source is recorded.
+    assert m["commit"] and (m["planner_dir"] is None or m["planner_commit"] or m.get("planner_source"))
 
 
 def test_training_reads_the_kept_folders_as_they_are():
