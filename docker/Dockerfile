@@ -11,7 +11,7 @@ ARG RAY_IMAGE=rayproject/ray:2.61.0-py311-cpu
 # ---- runtime: the service, no torch -------------------------------------------------------
 FROM ${BASE_IMAGE} AS runtime
 ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 \
-    VADV2_HOST=0.0.0.0 VADV2_PORT=8000
+    VADV2_HOST=0.0.0.0 VADV2_PORT=8000 VADV2_GRPC_PORT=8001
 WORKDIR /app
 COPY pyproject.toml README.md ./
 COPY models ./models
@@ -25,7 +25,7 @@ RUN pip install . && rm -rf build *.egg-info && useradd --system --uid 10001 --h
 USER vadv2
 # Mount another model directory here and set VADV2_MODEL_DIR=/models/<name>/<version>.
 VOLUME ["/models"]
-EXPOSE 8000
+EXPOSE 8000 8001
 HEALTHCHECK --interval=10s --timeout=3s --start-period=20s --retries=3 \
     CMD python -c "import os, urllib.request; urllib.request.urlopen(f'http://127.0.0.1:{os.environ.get(\"VADV2_PORT\", \"8000\")}/readyz', timeout=2)"
 ENTRYPOINT ["vadv2-serve"]

@@ -7,7 +7,7 @@ services:
       context: ..
       dockerfile: docker/Dockerfile
       target: runtime
-    ports: ["8000:8000"]
+    ports: ["8000:8000", "8001:8001"]
     environment:
       VADV2_THREADS: "0"
       VADV2_MAX_QUEUE_SIZE: "64"

@@ -25,6 +25,7 @@ from .decoding import Decoder
 from .docs import add_docs
 from .engine import Engine
 from .errors import ServiceError, error_response
+from .grpc_v2 import build_server as build_grpc_server
 from .protocol import (
     REQUEST_ID_MAX,
     ErrorEnvelope,
@@ -32,7 +33,7 @@ from .protocol import (
     PlanRequest,
     V2InferRequest,
 )
-from .schema import served_schema
+from .schema import served_paths, served_schema
 from .settings import Settings
 from .state import State, get_state
 from .v2 import build_router
@@ -162,6 +163,7 @@ def _document_bodies(app: FastAPI, state: State) -> None:
             max_top_k=settings.max_top_k,
             threshold_range=(settings.threshold_min, settings.threshold_max),
         )
+        served_paths(schema["paths"], info.name)
         app.openapi_schema = schema
         return schema
 
@@ -270,20 +272,31 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
         state.batcher.start()
         state.decoder = Decoder(info, settings)
         await asyncio.to_thread(state.decoder.warm_up)
+        grpc_server = None
+        if settings.allow_grpc:
+            grpc_server = build_grpc_server(state)
+            await grpc_server.start()
         state.startup_seconds = time.perf_counter() - start
         state.ready = True
         log.info(
-            "serving %s v%s (%s planner on %s) from %s (warm-up %.2f s, ready in %.2f s)",
+            "serving %s v%s (%s planner on %s) from %s on HTTP %s:%d%s (warm-up %.2f s, ready in %.2f s)",
             info.name,
             info.version,
             state.engine.planner_variant,
             state.engine.provider,
             settings.model_dir,
+            settings.host,
+            settings.port,
+            f" and gRPC :{settings.grpc_port}" if settings.allow_grpc else "",
             warm,
             state.startup_seconds,
         )
         yield
         state.ready = False
+        if grpc_server is not None:
+            # New calls are refused from here; the ones in flight finish first (SIGTERM drains
+            # gRPC as uvicorn drains HTTP).
+            await grpc_server.stop(grace=30.0)
         await asyncio.to_thread(state.batcher.drain, 30.0)
         await asyncio.to_thread(state.decoder.close)
 

@@ -1,7 +1,8 @@
 """Micro-batching: a bounded queue in front of one worker thread that owns the engine.
 
-HTTP handlers `submit` a job and await its future; a full queue refuses at once (the handler
-answers 429 with Retry-After), so waiting is bounded by the queue size. The worker `collect`s a
+HTTP handlers ask `admits` whether a job would be computed in time, `submit` it and await its
+future; a job that would not, or a full queue, is refused at once (the handler answers 429 with
+Retry-After), so waiting is bounded by the deadline and the queue size. The worker `collect`s a
 batch: the first job, then whatever compatible jobs arrive within max_queue_delay, up to
 max_batch_size; jobs past their deadline, or too close to it to be computed in their batch
 (measured per row, `row_seconds`), are taken out and answered 504 without being run, and jobs
@@ -25,6 +26,20 @@ from .pipeline import PlanJob, run_batch
 
 log = logging.getLogger("vadv2.service")
 
+# The time a row takes is the 90th percentile of the last 128 measured. A mean let requests in
+# whose wait then outran it: on 2 shared cores the time per row swings by 2x within seconds (the
+# HTTP side and other processes take a core), and a queued request waits through the slow rows as
+# well as the fast ones. 128 rows (20-30 s at saturation on 2 cores) keep the last slow spell in
+# the window; a replay of measured row times missed several times more deadlines with 64.
+ROW_WINDOW = 128
+ROW_PERCENTILE = 0.9
+# Admission lets in what that estimate finishes within 1 / 1.5 of the time left to the deadline;
+# the rest is for the machine slowing down while the request waits. At 2x and 4x the saturation
+# rate, the mean with a margin of 1.2 let 9-17 % of admitted requests miss their deadline; the
+# replay put this percentile at 2-3 % with 1.2 and under 0.1 % with 1.5. Throughput is the same
+# (under overload the queue never runs dry), only the queue is shorter.
+ADMISSION_MARGIN = 1.5
+
 
 class Overloaded(RuntimeError):
     """The queue is full."""
@@ -39,6 +54,7 @@ class Pending:
     job: PlanJob
     future: asyncio.Future
     loop: asyncio.AbstractEventLoop
+    queued: float = 0.0  # time.monotonic() when submitted
 
 
 def collect(
@@ -97,9 +113,10 @@ def collect(
     # A batch takes its rows' time together: a job that would miss its deadline in this one is
     # answered now rather than computed and then refused. The job with the latest deadline always
     # runs, so the estimate keeps being measured (one too long would otherwise expire every job
-    # and never be corrected); a batch of one is run as it is.
+    # and never be corrected); a batch of one is run as it is. No margin on run_s: it is a high
+    # percentile already, and a job expired here that would have made it is a 504 for nothing.
     if len(batch) > 1:
-        finish = now() + 1.2 * run_s * len(batch)  # 1.2: the margin admission allows too
+        finish = now() + run_s * len(batch)
         keep = max(batch, key=lambda p: p.job.deadline)
         expired += [p for p in batch if p is not keep and p.job.deadline < finish]
         batch = [p for p in batch if p is keep or p.job.deadline >= finish]
@@ -128,13 +145,16 @@ class Batcher:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="vadv2-batcher", daemon=True)
         self.in_flight = 0
-        # Running average of the time one row (request) occupies the worker, for admission, expiry
-        # and Retry-After. Per row, not per batch: with batching on, a batch of 8 took 0.94 s
-        # against ~0.1 s for one, and a per-batch average let requests in that missed their
-        # deadlines by up to 1 s. Back-to-back batches are timed end to end, so the HTTP work that
-        # shares the cores with inference under load is counted (the graph alone underestimated
-        # by ~20 %).
+        # The time one row (request) occupies the worker (ROW_PERCENTILE of the last ROW_WINDOW),
+        # for admission, expiry and Retry-After. Per row, not per batch: with batching on, a batch
+        # of 8 took 0.94 s against ~0.1 s for one, and a per-batch figure let requests in that
+        # missed their deadlines by up to 1 s. A batch is timed from when the worker could have
+        # started it (the previous batch's end, or its first job's arrival in the queue if later)
+        # to its end, so the worker's time between batches is counted: under load it waits there
+        # for the GIL the HTTP side holds (timing only the graph underestimated by ~20 %, and
+        # a fixed 5 ms for "back to back" missed the 1 in 10 gaps that were longer).
         self.row_seconds = 0.05
+        self._rows: deque[float] = deque(maxlen=ROW_WINDOW)
         self._last_batch_end = 0.0
         self._batch_started = 0.0
 
@@ -142,7 +162,10 @@ class Batcher:
         self._thread.start()
 
     def depth(self) -> int:
-        return self.queue.qsize() + len(self.carry) + self.in_flight
+        return self.queued() + self.in_flight
+
+    def queued(self) -> int:
+        return self.queue.qsize() + len(self.carry)
 
     def finish_estimate_s(self, rows: int = 0) -> float:
         """Seconds until `rows` more jobs submitted now would have been computed (0: until the queue
@@ -153,14 +176,23 @@ class Batcher:
         in_flight = (
             max(self._batch_started + self.in_flight * row - time.monotonic(), 0.0) if self.in_flight else 0.0
         )
-        queued = self.queue.qsize() + len(self.carry) + rows
+        queued = self.queued() + rows
         return in_flight + math.ceil(queued / self.max_batch_size) * min(queued, self.max_batch_size) * row
+
+    def admits(self, rows: int, deadline: float) -> bool:
+        """Whether `rows` more jobs submitted now would be computed before `deadline` (a
+        time.monotonic()), with ADMISSION_MARGIN to spare. With nothing queued, always: such a
+        job waits for at most the batch in flight, and a server that is not overloaded must not
+        refuse."""
+        if not self.queued():
+            return True
+        return time.monotonic() + ADMISSION_MARGIN * self.finish_estimate_s(rows) <= deadline
 
     def submit(self, job: PlanJob) -> asyncio.Future:
         loop = asyncio.get_running_loop()
         future = loop.create_future()
         try:
-            self.queue.put_nowait(Pending(job, future, loop))
+            self.queue.put_nowait(Pending(job, future, loop, time.monotonic()))
         except queue.Full:
             raise Overloaded(f"queue full ({self.queue.maxsize} requests waiting)") from None
         return future
@@ -219,9 +251,10 @@ class Batcher:
                 for p, row in zip(batch, rows, strict=True):
                     self._resolve(p, (row, started))
                 end = time.monotonic()
-                busy = started - self._last_batch_end < 0.005  # straight from one batch to this
-                span = end - (self._last_batch_end if busy else started)
-                self.row_seconds = 0.9 * self.row_seconds + 0.1 * span / len(batch)
+                could_start = max(self._last_batch_end, min(p.queued for p in batch))
+                self._rows.append((end - could_start) / len(batch))
+                ranked = sorted(self._rows)
+                self.row_seconds = ranked[math.ceil(ROW_PERCENTILE * len(ranked)) - 1]
                 self._last_batch_end = end
                 if self.on_batch:
                     self.on_batch(batch, started)

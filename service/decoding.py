@@ -110,8 +110,14 @@ class ClientWatch:
     work: work left on the event loop after a job is queued holds the GIL its worker thread needs
     to start the graph."""
 
-    def __init__(self, request: Request):
-        self.gone = asyncio.ensure_future(request.receive())
+    def __init__(self, request: Request | None):
+        # None: a gRPC call. Its server cancels the handler when the client goes, which cancels
+        # the work too, so there is nothing to watch.
+        self.gone = (
+            asyncio.ensure_future(request.receive())
+            if request is not None
+            else asyncio.get_running_loop().create_future()
+        )
 
     async def result(self, work: Awaitable[T], timeout: float | None = None) -> T:
         """`work`'s result. If the client goes away first, `work` is cancelled (a queued plan is

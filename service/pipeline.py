@@ -26,6 +26,8 @@ from .protocol import (
 from .settings import Settings
 from .tensors import from_image, from_json_value
 
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+
 
 @dataclass
 class PlanJob:
@@ -59,7 +61,9 @@ def parse_array(
 ) -> np.ndarray:
     if isinstance(value, B64Tensor):  # validated by pydantic; decoded (and shape-checked) here
         value = value.model_dump()
-    arr = value if isinstance(value, np.ndarray) else from_json_value(name, value, dtype, max_elements)
+    # JSON numbers are read as float64 so that the range below is checked on the numbers as sent.
+    read_as = "float64" if dtype == "float32" else dtype
+    arr = value if isinstance(value, np.ndarray) else from_json_value(name, value, read_as, max_elements)
     if arr.ndim != ndim:
         raise InputError(name, f"expected {ndim} dimensions, got shape {list(arr.shape)}")
     if dtype == "bool":
@@ -71,14 +75,17 @@ def parse_array(
     else:
         if arr.dtype.kind != "f":
             raise InputError(name, f"expected floating-point values, got {arr.dtype}")
-        arr = arr.astype(np.float32, copy=False)
         # One pass over the extremes checks both: NaN propagates through max and min, Inf is the
         # largest magnitude (every numpy call on this path pays for caches a planner run left cold).
+        # Before the cast: float32 would round 10000.0004 to the limit itself, and 1e39 to Inf.
         extreme = max(float(arr.max(initial=0)), -float(arr.min(initial=0)))
         if not math.isfinite(extreme):
             raise InputError(name, "contains NaN or Inf")
         if max_abs is not None and extreme > max_abs:
             raise InputError(name, f"values beyond +-{max_abs:g}")
+        if extreme > FLOAT32_MAX:
+            raise InputError(name, "values beyond the float32 range")
+        arr = arr.astype(np.float32, copy=False)
     return arr
 
 
@@ -210,32 +217,31 @@ def decode(
             "rule_filter",
             "needs images: it checks trajectories against the encoder's predicted agents and lanes",
         )
-    ego = info.spec.ego_state(arrays.get("ego_state", req.ego_state))
-    if np.abs(ego).max(initial=0) > MAX_INPUT_ABS:
+    ego_value = arrays.get("ego_state", req.ego_state)
+    ego = info.spec.ego_state(ego_value)
+    # The range is checked on the numbers as sent: float32 rounds 10000.0004 to the limit itself.
+    sent = list(ego_value.values()) if isinstance(ego_value, dict) else ego_value
+    if np.abs(np.asarray(sent, np.float64)).max(initial=0) > MAX_INPUT_ABS:
         raise InputError("ego_state", f"values beyond +-{MAX_INPUT_ABS:g}")
     t = info.vocabulary.shape[1]
     cand_value = arrays.get("candidates", getattr(req, "candidates", None))
     if cand_value is None or (isinstance(cand_value, list) and not cand_value):
         candidates = np.zeros((0, t, 2), np.float32)  # [] is no candidates, not a 1-d array
     else:
-        candidates = parse_array("candidates", cand_value, "float32", 3)
+        candidates = parse_array("candidates", cand_value, "float32", 3, max_abs=MAX_COORD_M)
         if candidates.shape[1:] != (t, 2) or len(candidates) > settings.max_candidates:
             raise InputError(
                 "candidates",
                 f"expected shape (K, {t}, 2) with K <= {settings.max_candidates}, got {list(candidates.shape)}",
             )
-        if np.abs(candidates).max(initial=0) > MAX_COORD_M:
-            raise InputError("candidates", f"coordinates beyond +-{MAX_COORD_M} m")
     previous = arrays.get("previous_plan", getattr(req, "previous_plan", None))
     if previous is not None:
-        previous = parse_array("previous_plan", previous, "float32", 2)
+        previous = parse_array("previous_plan", previous, "float32", 2, max_abs=MAX_COORD_M)
         if previous.shape[1:] != (3,) or not 0 < len(previous) <= MAX_PREVIOUS_POINTS:
             raise InputError(
                 "previous_plan",
                 f"expected (M, 3) rows of t, x, y with 1 <= M <= {MAX_PREVIOUS_POINTS}, got {list(previous.shape)}",
             )
-        if np.abs(previous).max() > MAX_COORD_M:
-            raise InputError("previous_plan", f"values beyond +-{MAX_COORD_M} (seconds and metres)")
     deadline_ms = req.deadline_ms or settings.deadline_ms
     return PlanJob(
         request_id=req.request_id or uuid.uuid4().hex,

@@ -42,7 +42,10 @@ def _json_integer(value: Any) -> Any:
 # Integers are otherwise lax: JSON Schema counts 47.0 as an integer, so the server must too (47.5
 # is refused).
 Integer = Annotated[int, BeforeValidator(_json_integer)]
-Pixel = Annotated[Integer, Field(ge=0, le=255)]
+# The bounds before the validator: after it, pydantic writes them into the JSON schema as "ge" and
+# "le", which JSON Schema does not know, instead of "minimum" and "maximum".
+Pixel = Annotated[int, Field(ge=0, le=255), BeforeValidator(_json_integer)]
+Count = Annotated[int, Field(ge=0), BeforeValidator(_json_integer)]
 
 
 class Request(BaseModel):
@@ -53,7 +56,7 @@ class B64Tensor(Request):
     """A tensor as base64 of its little-endian bytes, row-major."""
 
     b64: str = Field(description="base64 of len = prod(shape) * itemsize bytes")
-    shape: list[Annotated[Integer, Field(ge=0)]] = Field(max_length=8)
+    shape: list[Count] = Field(max_length=8)
     dtype: Literal["float32", "float64", "float16", "int64", "int32", "uint8", "bool"]
 
 
@@ -297,10 +300,22 @@ class V2Tensor(BaseModel):
     )
 
 
+# The planner outputs a v2 request may ask for by name.
+V2OutputName = Literal["logits", "probabilities", "candidate_logits", "candidate_probabilities"]
+
+
+class V2OutputParameters(BaseModel):
+    # Other keys are the protocol's extensions, accepted as Triton accepts them.
+    model_config = ConfigDict(extra="allow")
+    binary_data: Flag = Field(
+        False, description="return this output as raw bytes after the JSON header (binary tensor extension)"
+    )
+
+
 class V2RequestedOutput(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    name: str
-    parameters: dict[str, Any] | None = None
+    name: V2OutputName
+    parameters: V2OutputParameters | None = None
 
 
 class V2InferRequest(BaseModel):

@@ -49,7 +49,9 @@ def deployment_options(args: dict) -> tuple[dict, dict[str, str]]:
             f"unknown arguments {sorted(unknown)}: expected deployment options {sorted(DEPLOYMENT_KEYS)} "
             "or service settings (vadv2-serve --help)"
         )
-    env = {f"VADV2_{k.upper()}": str(v) for k, v in args.items() if k in Settings.model_fields}
+    # gRPC off unless asked for: every replica would bind the same port (Ray Serve has its own proxy).
+    env = {"VADV2_ALLOW_GRPC": "false"}
+    env.update({f"VADV2_{k.upper()}": str(v) for k, v in args.items() if k in Settings.model_fields})
     Settings(**{k: v for k, v in args.items() if k in Settings.model_fields})  # fail now, with one message
     threads = int(args.get("threads", 0) or 0)
     options: dict = {

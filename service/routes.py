@@ -13,7 +13,6 @@ from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from .decoding import SAFETENSORS, decode_plan_body
 from .errors import ServiceError, error_response
 from .protocol import GroupSpec, Health, ModelSummary, PlanResponse
-from .response import encode
 from .state import StateDep
 
 log = logging.getLogger("vadv2.service")
@@ -44,18 +43,7 @@ async def plan(request: Request, st: StateDep) -> Response:
     ctype = request.headers.get("content-type", "application/json").split(";")[0].strip().lower()
     job = await st.decode(request, decode_plan_body, ctype, arrival)
     [(row, started)] = await st.run(request, [job], "scene")
-    response = encode(job, row, st.engine.info, started)
-    st.metrics.decisions.labels(response.decision.use).inc()
-    log.info(
-        "plan",
-        extra={
-            "request_id": job.request_id,
-            "decision": response.decision.use,
-            "top1": response.confidence.top1,
-            "total_ms": round(response.timings.total_ms, 2),
-            "batch_size": response.timings.batch_size,
-        },
-    )
+    response = st.answer(job, row, started)
     # Serialised here, once: returning the model would make FastAPI validate it again.
     return Response(response.model_dump_json(exclude_none=True), media_type="application/json")
 

@@ -7,6 +7,9 @@ from vadv2.contract.consistency import MAX_PREVIOUS_POINTS
 
 from .protocol import MAX_COORD_M, MAX_INPUT_ABS, MAX_TOKENS_PER_GROUP
 
+# How every base64 PNG (its 8-byte signature) and every base64 JPEG (its FF D8 FF start) begins.
+PNG_B64, JPEG_B64 = "iVBORw0KGgo", "/9j/"
+
 
 def _number(limit: float) -> dict:
     return {"type": "number", "minimum": -limit, "maximum": limit}
@@ -97,8 +100,10 @@ def served_schema(
         "type": "array",
         "minItems": history,
         "maxItems": history,
-        "items": {"type": "string", "format": "byte"},
-        "description": f"{history} base64 PNG/JPEG frames of {width}x{height}, oldest first",
+        # The base64 of the PNG signature or of a JPEG's start-of-image marker: the server decodes
+        # nothing else (an empty string is no frame).
+        "items": {"type": "string", "format": "byte", "pattern": f"^({PNG_B64}|{JPEG_B64})"},
+        "description": f"{history} base64 PNG/JPEG frames of {width}x{height}, 8 bits per channel, oldest first",
     }
     for name in ("ScenePlanRequest", "ImagePlanRequest", "PlanRequest"):
         props = components[name]["properties"]
@@ -116,13 +121,13 @@ def served_schema(
                 "properties": {g: {"$ref": "#/components/schemas/SceneGroupInput"} for g, _ in groups},
                 "required": [g for g, _ in groups],
                 "additionalProperties": False,
-            }
+            },
+            {"type": "null"},
         ],
         "description": scene["scene"]["description"],
     }
-    # No null for scene / scene_tokens: the oneOf below counts a present key as the form chosen.
     scene["scene_tokens"] = {
-        "anyOf": [_matrix((total, total), d_model, _number(MAX_INPUT_ABS)), b64],
+        "anyOf": [_matrix((total, total), d_model, _number(MAX_INPUT_ABS)), b64, {"type": "null"}],
         "description": f"ungrouped ({total}, {d_model}) tokens in cascade order {dict(groups)}",
     }
     scene["scene_mask"] = {
@@ -134,15 +139,26 @@ def served_schema(
         "description": scene["scene_mask"]["description"],
     }
     # An encoded scene comes either per group or ungrouped: exactly one of the two, and scene_mask
-    # only with the ungrouped form (per-group masks sit beside their tokens).
+    # only with the ungrouped form (per-group masks sit beside their tokens). null is absent, as
+    # for every optional field: the form chosen is the key with a value.
+    given, absent = {"not": {"type": "null"}}, {"type": "null"}
     components["ScenePlanRequest"]["oneOf"] = [
         {
             "required": ["scene"],
-            "not": {"anyOf": [{"required": ["scene_tokens"]}, {"required": ["scene_mask"]}]},
+            "properties": {"scene": given, "scene_tokens": absent, "scene_mask": absent},
         },
-        {"required": ["scene_tokens"], "not": {"required": ["scene"]}},
+        {"required": ["scene_tokens"], "properties": {"scene_tokens": given, "scene": absent}},
     ]
     components["ImagePlanRequest"]["properties"]["images"] = {
         "anyOf": [frames, {"$ref": "#/components/schemas/B64Tensor"}, encoded],
         "description": "sensor stack, oldest frame first",
     }
+
+
+def served_paths(paths: dict, model_name: str) -> None:
+    """Writes the served model's name into the v2 routes' {name} (in place): any other is a 404."""
+    for operations in paths.values():
+        for operation in operations.values():
+            for parameter in operation.get("parameters", []):
+                if parameter["in"] == "path" and parameter["name"] == "name":
+                    parameter["schema"]["enum"] = [model_name]

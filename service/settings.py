@@ -28,6 +28,8 @@ class Settings(BaseSettings):
 
     host: str = Field("127.0.0.1", description="interface to bind")
     port: int = Field(8000, ge=1, le=65535, description="TCP port")
+    allow_grpc: bool = Field(True, description="also serve OIP v2 over gRPC (KServe's GRPCInferenceService)")
+    grpc_port: int = Field(8001, ge=1, le=65535, description="gRPC port (Triton's)")
     model_dir: Path = Field(
         default_factory=default_model_dir, description="exported model directory (vadv2-export output)"
     )

@@ -5,6 +5,7 @@ scored rows."""
 from __future__ import annotations
 
 import asyncio
+import logging
 import math
 import time
 from typing import Annotated
@@ -19,7 +20,11 @@ from .engine import Engine
 from .errors import ServiceError
 from .metrics import Metrics
 from .pipeline import PlanJob
+from .protocol import PlanResponse
+from .response import encode
 from .settings import Settings
+
+log = logging.getLogger("vadv2.service")
 
 
 class State:
@@ -49,14 +54,20 @@ class State:
         for p in batch:
             m.queue_wait.observe(max(started - p.job.arrival - p.job.decode_ms / 1000.0, 0.0))
 
-    async def decode(self, request: Request, decoder, *args):
-        """**decode** -> admit -> submit -> wait -> encode: 503 until ready, the body read within its
-        limit, `decoder(body, *args, info=, settings=)` run off the event loop, InputError as 4xx."""
+    async def decode(self, source: Request | bytes, decoder, *args):
+        """**decode** -> admit -> submit -> wait -> encode: 503 until ready, the body (an HTTP
+        request's, read within its limit, or a gRPC message's bytes) held in the body budget,
+        `decoder(body, *args, info=, settings=)` run off the event loop, InputError as 4xx."""
         if not self.ready:
             raise ServiceError(503, "not_ready", "model is loading or shutting down", retry_after=1)
+        request = source if isinstance(source, Request) else None
         hold = self.bodies.hold()
         try:
-            body = await read_body(request, self.settings.max_body_bytes, hold)
+            if request is None:
+                body = source
+                hold.grow(len(body))
+            else:
+                body = await read_body(request, self.settings.max_body_bytes, hold)
             if self.decoder.inline(body):  # synchronous: nothing to race a disconnect against
                 return decoder(body, *args, info=self.decoder.info, settings=self.settings)
             watch = ClientWatch(request)
@@ -69,17 +80,17 @@ class State:
         finally:
             hold.release()
 
-    async def run(self, request: Request, jobs: list[PlanJob], field: str) -> list[tuple[dict, float]]:
-        """decode -> **admit -> submit -> wait** -> encode: the steps /plan and v2 share, so both
-        refuse alike. Admission refuses now (429) what would expire in the queue; a full queue is
-        429 with none of the jobs left queued; a missed deadline 504; non-finite scores 422 on `field`.
+    async def run(self, request: Request | None, jobs: list[PlanJob], field: str) -> list[tuple[dict, float]]:
+        """decode -> **admit -> submit -> wait** -> encode: the steps /plan, HTTP v2 and gRPC share,
+        so all refuse alike (`request` None: a gRPC call, which its server cancels if the client
+        goes). Admission refuses now (429) what would expire in the queue; a full queue is 429
+        with none of the jobs left queued; a missed deadline 504; non-finite scores 422 on `field`.
         Returns (row, started) per job."""
         wait, deadline = self.batcher.finish_estimate_s(), min(j.deadline for j in jobs)
-        # 1.2: margin for the estimate's own error; a refused request costs a retry, a late one a 504.
-        if (
-            self.batcher.depth()
-            and time.monotonic() + 1.2 * self.batcher.finish_estimate_s(len(jobs)) > deadline
-        ):
+        # Refused now rather than let in to miss: a refused request costs a retry, a late one a 504
+        # after the whole deadline. Nothing is awaited between this check and the submits below, so
+        # no other request is admitted on the same estimate.
+        if not self.batcher.admits(len(jobs), deadline):
             self.metrics.rejections.labels("would_miss_deadline").inc()
             raise ServiceError(
                 429,
@@ -119,6 +130,23 @@ class State:
                     422, "validation_error", "the inputs drove the planner to non-finite scores", field
                 )
         return results
+
+    def answer(self, job: PlanJob, row: dict, started: float) -> PlanResponse:
+        """decode -> admit -> submit -> wait -> **encode**: a /plan job's response (over HTTP or
+        gRPC), its decision counted and logged with the request id."""
+        response = encode(job, row, self.engine.info, started)
+        self.metrics.decisions.labels(response.decision.use).inc()
+        log.info(
+            "plan",
+            extra={
+                "request_id": job.request_id,
+                "decision": response.decision.use,
+                "top1": response.confidence.top1,
+                "total_ms": round(response.timings.total_ms, 2),
+                "batch_size": response.timings.batch_size,
+            },
+        )
+        return response
 
     def on_expired(self, _: Pending) -> None:
         self.metrics.rejections.labels("deadline").inc()

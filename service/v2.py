@@ -11,8 +11,10 @@ the same way.
 
 from __future__ import annotations
 
+import importlib.metadata
 import json
 import time
+from typing import get_args
 
 import numpy as np
 from fastapi import APIRouter, Request
@@ -32,6 +34,7 @@ from .protocol import (
     V2InferRequest,
     V2InferResponse,
     V2ModelMetadata,
+    V2OutputName,
     V2Tensor,
     V2TensorMeta,
 )
@@ -41,7 +44,55 @@ V2_DTYPES = dtype_names("v2")
 JSON_NAMES = dtype_names("json")  # the manifest's tensor specs name types as JSON does
 V2_NAMES = {np.dtype(v): k for k, v in V2_DTYPES.items()}
 HEADER_LENGTH = "inference-header-content-length"
-OUTPUTS = ("logits", "probabilities", "candidate_logits", "candidate_probabilities")
+SERVER_NAME = "vadv2-serve"
+SERVER_VERSION = importlib.metadata.version("vadv2-serve")
+OUTPUTS = get_args(V2OutputName)
+HEADER_NAME = "Inference-Header-Content-Length"
+
+# The body and the answer come as JSON or, in the binary tensor extension, as a JSON header and
+# raw tensors after it; the header parameter gives that JSON header's length.
+INFER_OPENAPI = {
+    "parameters": [
+        {
+            "name": HEADER_NAME,
+            "in": "header",
+            "required": False,
+            "schema": {"type": "integer", "minimum": 0},
+            "description": "the byte length of the JSON header before the binary tensors: required with an "
+            "application/octet-stream body, at most the body's length; absent, the whole body is JSON",
+        }
+    ],
+    "requestBody": {
+        "required": True,
+        "content": {
+            "application/json": {"schema": {"$ref": "#/components/schemas/V2InferRequest"}},
+            "application/octet-stream": {
+                "schema": {"type": "string", "format": "binary"},
+                "description": f"binary tensor extension: a V2InferRequest JSON header ({HEADER_NAME} bytes), "
+                "then each input with parameters.binary_data_size as raw little-endian bytes, in order",
+            },
+        },
+    },
+    "responses": {
+        "200": {
+            "description": "the outputs asked for, as JSON or, with parameters.binary_data on an output, "
+            "a JSON header and raw tensors",
+            "headers": {
+                HEADER_NAME: {
+                    "schema": {"type": "integer", "minimum": 0},
+                    "description": "with an application/octet-stream answer: the byte length of its JSON header",
+                }
+            },
+            "content": {
+                "application/octet-stream": {
+                    "schema": {"type": "string", "format": "binary"},
+                    "description": f"a V2InferResponse JSON header ({HEADER_NAME} bytes), then each output "
+                    "with parameters.binary_data_size as raw little-endian float32, in order",
+                }
+            },
+        }
+    },
+}
 
 
 def _shape(spec_shape: list) -> list[int]:
@@ -72,19 +123,7 @@ def build_router(get_state) -> APIRouter:
 
     @router.get("/models/{name}", response_model=V2ModelMetadata)
     async def metadata(name: str, request: Request) -> V2ModelMetadata:
-        info = check_model(get_state(request), name)
-        m = info.manifest.planner
-        meta = [
-            V2TensorMeta(name=s.name, datatype=V2_NAMES[np.dtype(JSON_NAMES[s.dtype])], shape=_shape(s.shape))
-            for s in m.inputs
-        ]
-        outs = [
-            V2TensorMeta(name=s.name, datatype=V2_NAMES[np.dtype(JSON_NAMES[s.dtype])], shape=_shape(s.shape))
-            for s in m.outputs
-        ]
-        return V2ModelMetadata(
-            name=info.name, versions=[info.version], platform="onnxruntime_onnx", inputs=meta, outputs=outs
-        )
+        return model_metadata(check_model(get_state(request), name))
 
     @router.get("/models/{name}/ready", response_model=Health)
     async def model_ready(name: str, request: Request):
@@ -94,34 +133,47 @@ def build_router(get_state) -> APIRouter:
             raise ServiceError(503, "not_ready", "model is loading or shutting down", retry_after=1)
         return Health(status="ready")
 
-    @router.post(
-        "/models/{name}/infer",
-        response_model=V2InferResponse,
-        openapi_extra={
-            "requestBody": {
-                "required": True,
-                "content": {
-                    "application/json": {"schema": {"$ref": "#/components/schemas/V2InferRequest"}},
-                    "application/octet-stream": {
-                        "schema": {"type": "string", "format": "binary"},
-                        "description": "binary tensor extension: JSON header (Inference-Header-Content-Length bytes) + raw tensors",
-                    },
-                },
-            }
-        },
-    )
+    @router.post("/models/{name}/infer", response_model=V2InferResponse, openapi_extra=INFER_OPENAPI)
     async def infer(name: str, request: Request):
         arrival = time.monotonic()
         st = get_state(request)
         info = check_model(st, name)
-        request_id, wanted, jobs = await st.decode(
-            request, decode_v2_body, request.headers.get(HEADER_LENGTH), arrival
-        )
+        header_length = request.headers.get(HEADER_LENGTH)
+        ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
+        if header_length is None and ctype == "application/octet-stream":
+            # Without it the whole body is read as JSON, and raw tensors failed as "not valid JSON".
+            raise ServiceError(
+                400,
+                "bad_request",
+                "required with an application/octet-stream body: the byte length of the JSON header "
+                "that comes before the binary tensors",
+                HEADER_NAME,
+            )
+        request_id, wanted, jobs = await st.decode(request, decode_v2_body, header_length, arrival)
         rows = [row for row, _ in await st.run(request, jobs, "inputs")]
         outputs = {k: np.stack([r[k] for r in rows]) for k in OUTPUTS}
         return _encode(info, request_id, outputs, wanted)
 
     return router
+
+
+def model_metadata(info) -> V2ModelMetadata:
+    """The planner graph's inputs and outputs as v2 tensor metadata (HTTP and gRPC alike)."""
+
+    def meta(specs) -> list[V2TensorMeta]:
+        return [
+            V2TensorMeta(name=s.name, datatype=V2_NAMES[np.dtype(JSON_NAMES[s.dtype])], shape=_shape(s.shape))
+            for s in specs
+        ]
+
+    m = info.manifest.planner
+    return V2ModelMetadata(
+        name=info.name,
+        versions=[info.version],
+        platform="onnxruntime_onnx",
+        inputs=meta(m.inputs),
+        outputs=meta(m.outputs),
+    )
 
 
 def decode_v2_body(body: bytes, header_length: str | None, arrival: float, *, info, settings):
@@ -134,7 +186,7 @@ def decode_v2_body(body: bytes, header_length: str | None, arrival: float, *, in
         header_len = int(header_length)
     else:
         raise InputError(
-            "Inference-Header-Content-Length",
+            HEADER_NAME,
             f"must be a byte count between 0 and the body's {len(body)} bytes",
             400,
             "bad_request",
@@ -145,7 +197,7 @@ def decode_v2_body(body: bytes, header_length: str | None, arrival: float, *, in
         if header_length is None:
             raise
         raise InputError(
-            "Inference-Header-Content-Length",
+            HEADER_NAME,
             f"the first {header_len} bytes must be the JSON header: {exc.message}",
             400,
             "bad_request",
@@ -154,14 +206,12 @@ def decode_v2_body(body: bytes, header_length: str | None, arrival: float, *, in
         req = V2InferRequest.model_validate(payload)
     except ValidationError as exc:
         raise validation_error(exc) from None
-    wanted = {o.name: (o.parameters or {}).get("binary_data") is True for o in req.outputs or []} or {
+    wanted = {o.name: o.parameters is not None and o.parameters.binary_data for o in req.outputs or []} or {
         k: False for k in OUTPUTS
     }
-    unknown = set(wanted) - set(OUTPUTS)
-    if unknown:
-        raise InputError("outputs", f"unknown outputs {sorted(unknown)}; choose from {list(OUTPUTS)}")
     tensors = _decode_inputs(req, memoryview(body)[header_len:], settings.max_body_bytes)
-    return req.id, wanted, _jobs(info, settings, tensors, req.id, arrival)
+    deadline = arrival + settings.deadline_ms / 1000.0
+    return req.id, wanted, plan_jobs(info, settings, tensors, req.id, arrival, deadline)
 
 
 def _decode_inputs(req: V2InferRequest, binary: memoryview, max_elements: int) -> dict[str, np.ndarray]:
@@ -208,7 +258,11 @@ def _decode_inputs(req: V2InferRequest, binary: memoryview, max_elements: int) -
     return out
 
 
-def _jobs(info, settings, tensors: dict[str, np.ndarray], request_id, arrival: float) -> list[PlanJob]:
+def plan_jobs(
+    info, settings, tensors: dict[str, np.ndarray], request_id, arrival: float, deadline: float
+) -> list[PlanJob]:
+    """The planner graph's named input tensors (a batch) -> one PlanJob per row, each checked as
+    /plan checks its fields (HTTP and gRPC v2 alike)."""
     needed = [f"{g}_{p}" for g, _ in info.groups for p in ("tokens", "mask")] + ["navi", "ego_state"]
     missing = [n for n in needed if n not in tensors]
     unknown = set(tensors) - set(needed) - {"candidates"}
@@ -254,7 +308,7 @@ def _jobs(info, settings, tensors: dict[str, np.ndarray], request_id, arrival: f
                 return_distribution=False,
                 rule_filter=False,
                 arrival=arrival,
-                deadline=arrival + settings.deadline_ms / 1000.0,
+                deadline=deadline,
             )
         )
     return jobs
@@ -286,5 +340,5 @@ def _encode(info, request_id, outputs: dict[str, np.ndarray], wanted: dict[str, 
     return Response(
         header + b"".join(blobs),
         media_type="application/octet-stream",
-        headers={"Inference-Header-Content-Length": str(len(header))},
+        headers={HEADER_NAME: str(len(header))},
     )

@@ -199,8 +199,9 @@ class LiveServer:
         import sys
         import tempfile
 
-        self.port = free_port()
+        self.port, self.grpc_port = free_port(), free_port()
         self.url = f"http://127.0.0.1:{self.port}"
+        self.grpc_url = f"127.0.0.1:{self.grpc_port}"
         args = [
             sys.executable,
             "-m",
@@ -211,6 +212,8 @@ class LiveServer:
             str(self.port),
             "--threads",
             "1",
+            "--grpc-port",
+            str(self.grpc_port),
         ]
         for k, v in settings.items():
             args += [f"--{k.replace('_', '-')}", str(v)]

@@ -1,7 +1,7 @@
 """The project's pages as a newcomer reads them: the README, docs/, the model card and the changelog.
 Their commands run in the venv the quick start builds: every tool of ours comes from that venv,
 every console script, file and flag exists, every Python snippet compiles, and the self-contained
-ones run (the request examples and the SDK example against the shipped default model). Every
+ones run (the request, SDK and gRPC examples against the shipped default model). Every
 relative link and anchor points at something that exists, and no page speaks of how it was made
 (work sessions, issue numbers). Each test is parametrised by page, so a failure names it."""
 
@@ -107,6 +107,7 @@ REQUESTS = [
     if bodies and "/plan" in shell
 ]
 SDK = [(name, block) for name, found in PYTHON.items() for block in found if "PlannerClient(" in block]
+GRPC = [(name, block) for name, found in PYTHON.items() for block in found if "127.0.0.1:8001" in block]
 
 
 def numbered(items: list[tuple]) -> list[str]:
@@ -149,7 +150,7 @@ def test_the_pages_have_what_this_test_reads():
         "vadv2-export",
         "vadv2-loadtest",
     }
-    assert sum(map(len, PYTHON.values())) >= 3 and len(REQUESTS) >= 2 and SDK
+    assert sum(map(len, PYTHON.values())) >= 3 and len(REQUESTS) >= 2 and SDK and GRPC
 
 
 @pytest.mark.parametrize("page", DOCS)
@@ -231,6 +232,11 @@ def test_the_request_examples_plan_on_the_default_model(default_server, page, sh
 def test_the_sdk_examples_run(default_server, page, example):
     assert "http://127.0.0.1:8000" in example, page
     run_python(example.replace("http://127.0.0.1:8000", default_server.url))
+
+
+@pytest.mark.parametrize(("page", "example"), GRPC, ids=numbered(GRPC))
+def test_the_grpc_examples_run(default_server, page, example):
+    run_python(example.replace("127.0.0.1:8001", default_server.grpc_url))
 
 
 class Rendered(HTMLParser):

@@ -16,7 +16,8 @@ the machine's slow and fast spells (run one after another, the bare session move
 plans/s between runs here). Ratios are to (4). The closed loops go through httpx (as the SDK) or,
 with --client raw, bare HTTP/1.1 keep-alive connections (the client library's cost left out); the
 open loops always through httpx. Needs the train/export extras (torch) for (3) and
-the `benchmark` extra (litserve) for (2); a benchmark, not a test.
+the `benchmark` extra (litserve) for (2); a benchmark, not a test. Here the load generator shares
+the server's cores; overhead.py measures the serving overhead with a core each.
 """
 
 from __future__ import annotations
@@ -124,6 +125,28 @@ LITSERVE_APP = textwrap.dedent("""
 BARE = "bare onnxruntime in-process"
 
 
+def cpu_model() -> str:
+    """The CPU a figure came from: lscpu's model name, family and model (AMD's "EPYC" alone does not
+    tell Zen 3 from Zen 4), and the vector extensions int8 speed depends on."""
+    fields: dict[str, str] = {}
+    with contextlib.suppress(OSError, subprocess.CalledProcessError):
+        out = subprocess.run(
+            ["lscpu"], capture_output=True, text=True, check=True, env={**os.environ, "LC_ALL": "C"}
+        ).stdout
+        fields = dict(line.split(":", 1) for line in out.splitlines() if ":" in line)
+    fields = {k.strip(): v.strip() for k, v in fields.items()}
+    flags = set(fields.get("Flags", "").split())
+    isa = [f for f in ("avx2", "avx512f", "avx512_vnni", "amx_int8") if f in flags]
+    name = fields.get("Model name", "unknown CPU")
+    return f"{name} (family {fields.get('CPU family', '?')} model {fields.get('Model', '?')}; {' '.join(isa) or 'no AVX2'})"
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
 def check_free(port: int) -> None:
     """A server left over on a port would answer for the one this run starts (which then fails
     to bind): refuse to measure it."""
@@ -150,19 +173,22 @@ def wait_ready(url: str, proc: subprocess.Popen, path: str) -> None:
 class Bare:
     """The planner session in-process, one request at a time, on the service's inputs: the limit."""
 
-    def __init__(self, model_dir: Path, key: str, threads: int):
+    def __init__(self, model_dir: Path, key: str, threads: int, feeds: dict[str, np.ndarray] | None = None):
+        """`feeds`: the planner graph's inputs (batch 1); by default a random scene of the served shapes."""
         manifest = Manifest.load(model_dir)
         c = manifest.config
         self.sess = ort_session(model_dir / manifest.path_of(key), threads)
-        rng = np.random.default_rng(0)
-        self.feeds = {
-            "navi": np.eye(len(c.navi_classes), dtype=np.float32)[:1],
-            "ego_state": np.array([[22.0] + [0.0] * (len(c.ego_state_fields) - 1)], np.float32),
-            "candidates": np.zeros((1, 0, c.num_waypoints, 2), np.float32),
-        }
-        for g in c.active_groups:
-            self.feeds[f"{g.name}_tokens"] = rng.normal(size=(1, g.size, c.d_model)).astype(np.float32)
-            self.feeds[f"{g.name}_mask"] = np.ones((1, g.size), bool)
+        if feeds is None:
+            rng = np.random.default_rng(0)
+            feeds = {
+                "navi": np.eye(len(c.navi_classes), dtype=np.float32)[:1],
+                "ego_state": np.array([[22.0] + [0.0] * (len(c.ego_state_fields) - 1)], np.float32),
+                "candidates": np.zeros((1, 0, c.num_waypoints, 2), np.float32),
+            }
+            for g in c.active_groups:
+                feeds[f"{g.name}_tokens"] = rng.normal(size=(1, g.size, c.d_model)).astype(np.float32)
+                feeds[f"{g.name}_mask"] = np.ones((1, g.size), bool)
+        self.feeds = feeds
         for _ in range(5):
             self.sess.run(None, self.feeds)
 
@@ -202,12 +228,19 @@ def in_turns(loads: dict, seconds: float, turns: int, offered: float | None) -> 
     return {name: summarize(results[name], walls[name], offered) for name in loads}
 
 
-def start(cmd: list[str], env: dict, log: Path) -> subprocess.Popen:
+def start(cmd: list[str], env: dict, log: Path, cores: set[int] | None = None) -> subprocess.Popen:
     """A server process in a session of its own, its output to `log` (an unread pipe would fill
-    and stall it)."""
+    and stall it); with `cores`, it and every thread and process it starts run on those only."""
+    pin = None if cores is None else (lambda: os.sched_setaffinity(0, cores))
     with log.open("w") as out:
         return subprocess.Popen(
-            cmd, env=env, stdout=out, stderr=subprocess.STDOUT, text=True, start_new_session=True
+            cmd,
+            env=env,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            text=True,
+            start_new_session=True,
+            preexec_fn=pin,
         )
 
 
@@ -265,6 +298,7 @@ def main() -> int:
     port = 8123
     url = f"http://127.0.0.1:{port}"
     ours = [sys.executable, "-m", "vadv2.service.cli", "--model-dir", args.model_dir, "--port", str(port)]
+    ours += ["--grpc-port", str(free_port())]
     ours += ["--threads", str(args.threads), "--log-level", "warning", "--max-queue-size", "1000"]
     ours += ["--planner-variant", args.planner_variant]  # the graph the peers and the bare session run
     folder = Path(args.out).resolve().parent

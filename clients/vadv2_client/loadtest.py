@@ -3,13 +3,15 @@
     vadv2-loadtest --mode open --rate 20 --duration 30            # fixed arrival rate
     vadv2-loadtest --mode closed --concurrency 4 --duration 30    # fixed concurrency
     vadv2-loadtest --mode open --sweep 5,10,20,40 --out runs/sweep.json --plot runs/sweep.png
+    vadv2-loadtest --transport grpc --grpc-target 127.0.0.1:8001 --mode closed --concurrency 4
 
 Open loop measures each request from its *scheduled* send time, so a slow server cannot hide its
 queueing by slowing the sender (no coordinated omission). Runs are bounded by --duration and
 --max-requests, and target loopback unless --allow-remote. Payloads: the binary (safetensors) or
 JSON encoded scene, or sensor images; with --data, images are real recorded frames from vadv2-data
 shards. Encoded-scene tokens are random with the served shapes: the planner's cost does not depend
-on their values.
+on their values. With --transport grpc the same bodies go to the `<model>_plan` model's ModelInfer
+(needs the `grpc` extra); the model description and the server's metrics still come from --url.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import math
 import re
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from urllib.parse import urlparse
 
@@ -32,6 +35,19 @@ from .client import build_plan_body
 
 PERCENTILES = (50, 90, 95, 99, 99.9)
 SERVER_SERIES = ("vadv2_queue_wait_seconds", "vadv2_inference_duration_seconds")
+GRPC_EXTRA = '--transport grpc needs the grpc extra: pip install -e "clients[grpc]"'
+MODEL_INFER = "/inference.GRPCInferenceService/ModelInfer"
+# The HTTP status each gRPC status stands for in the server's mapping (service/grpc_v2.py), so
+# both transports are counted alike.
+GRPC_STATUS = {
+    "OK": 200,
+    "INVALID_ARGUMENT": 422,
+    "NOT_FOUND": 404,
+    "RESOURCE_EXHAUSTED": 429,
+    "UNAVAILABLE": 503,
+    "DEADLINE_EXCEEDED": 504,
+    "INTERNAL": 500,
+}
 
 
 def make_payloads(info: dict, kind: str, data: str | None, count: int = 16, seed: int = 0) -> list:
@@ -71,12 +87,13 @@ def recorded_frames(data: str, shape: list[int], count: int) -> list[np.ndarray]
     return [np.ascontiguousarray(frames[i - h + 1 : i + 1]) for i in picks]
 
 
-def scrape(url: str) -> dict[str, float]:
+def scrape(url: str, series: tuple[str, ...] = SERVER_SERIES) -> dict[str, float]:
     """Sums and counts of the server-side histograms (for a before/after difference)."""
     text = httpx.get(url + "/metrics", timeout=5).text
     out: dict[str, float] = {}
-    for name in SERVER_SERIES:
-        for m in re.finditer(rf"^{name}_(sum|count)(\{{[^}}]*\}})? ([0-9.e+-]+)$", text, re.M):
+    for name in series:
+        # Label values are quoted and may hold braces: route="/v2/models/{name}/infer".
+        for m in re.finditer(rf'^{name}_(sum|count)(\{{(?:"[^"]*"|[^}}"])*\}})? ([0-9.e+-]+)$', text, re.M):
             key = f"{name}{m.group(2) or ''}_{m.group(1)}"
             out[key] = out.get(key, 0.0) + float(m.group(3))
     return out
@@ -107,11 +124,19 @@ def outcome(status: int) -> str:
 
 
 async def _one(
-    http: httpx.AsyncClient, url: str, payload, start: float, results: list, timeout: float
+    http: httpx.AsyncClient,
+    url: str,
+    payload,
+    start: float,
+    results: list,
+    timeout: float,
+    on_response: Callable[[httpx.Response], None] | None = None,
 ) -> None:
     instance = None
     try:
         r = await http.post(url + "/plan", content=payload.content, headers=payload.headers, timeout=timeout)
+        if on_response is not None:
+            on_response(r)
         instance = r.headers.get("x-vadv2-instance")
         kind = outcome(r.status_code)
     except httpx.TimeoutException:
@@ -122,8 +147,15 @@ async def _one(
 
 
 async def run_open(
-    url: str, payloads: list, rate: float, duration: float, max_requests: int, timeout: float
+    url: str,
+    payloads: list,
+    rate: float,
+    duration: float,
+    max_requests: int,
+    timeout: float,
+    on_response: Callable[[httpx.Response], None] | None = None,
 ) -> tuple[list, float]:
+    """`on_response` sees every response, for what the counts by status leave out (headers)."""
     results: list = []
     n = min(int(rate * duration), max_requests)
     async with httpx.AsyncClient(limits=httpx.Limits(max_connections=1000)) as http:
@@ -135,7 +167,9 @@ async def run_open(
             if delay > 0:
                 await asyncio.sleep(delay)
             tasks.append(
-                asyncio.create_task(_one(http, url, payloads[i % len(payloads)], scheduled, results, timeout))
+                asyncio.create_task(
+                    _one(http, url, payloads[i % len(payloads)], scheduled, results, timeout, on_response)
+                )
             )
         await asyncio.gather(*tasks)
         return results, time.perf_counter() - t0
@@ -160,7 +194,13 @@ async def run_closed(
 
 
 async def run_closed_raw(
-    url: str, payloads: list, concurrency: int, duration: float, max_requests: int, timeout: float
+    url: str,
+    payloads: list,
+    concurrency: int,
+    duration: float,
+    max_requests: int,
+    timeout: float,
+    path: str = "/plan",
 ) -> tuple[list, float]:
     """The closed loop over bare HTTP/1.1 keep-alive connections (asyncio streams, each request's
     bytes built once, the response read by its Content-Length): what the server costs without an
@@ -170,7 +210,7 @@ async def run_closed_raw(
     requests = [
         b"".join(
             [
-                f"POST /plan HTTP/1.1\r\nhost: {where.netloc}\r\ncontent-length: {len(p.content)}\r\n".encode(),
+                f"POST {path} HTTP/1.1\r\nhost: {where.netloc}\r\ncontent-length: {len(p.content)}\r\n".encode(),
                 *(f"{k}: {v}\r\n".encode() for k, v in p.headers.items()),
                 b"\r\n",
                 p.content,
@@ -223,6 +263,117 @@ async def _read_response(reader: asyncio.StreamReader) -> tuple[int, str | None]
     return status, instance
 
 
+def grpc_modules():
+    """grpc and the protocol's messages, imported only when gRPC is asked for: they are the
+    `grpc` extra, which the HTTP load test does without."""
+    try:
+        import grpc
+        from tritonclient.grpc import service_pb2
+    except ImportError:
+        raise ImportError(GRPC_EXTRA) from None
+    return grpc, service_pb2
+
+
+def grpc_plan_requests(payloads: list, model: str) -> list[bytes]:
+    """Each /plan body as a serialised ModelInferRequest to `<model>_plan` (one BYTES element:
+    4-byte little-endian length, then the body), built once so the loop only sends bytes."""
+    _, pb = grpc_modules()
+    out = []
+    for p in payloads:
+        req = pb.ModelInferRequest(model_name=f"{model}_plan")
+        req.inputs.add(name="request", datatype="BYTES", shape=[1])
+        req.raw_input_contents.append(len(p.content).to_bytes(4, "little") + p.content)
+        req.parameters["content_type"].string_param = p.headers["content-type"]
+        out.append(req.SerializeToString())
+    return out
+
+
+def grpc_outcome(code: str, from_server: bool) -> str:
+    """How a gRPC status (its name) is counted: as its HTTP twin would be. A DEADLINE_EXCEEDED
+    or UNAVAILABLE that the server did not send (no vadv2-error-type in the trailers) is the
+    client's own timeout or a lost connection, as on HTTP."""
+    if not from_server and code == "DEADLINE_EXCEEDED":
+        return "timeout"
+    if not from_server and code in ("UNAVAILABLE", "CANCELLED"):
+        return "connection"
+    return outcome(GRPC_STATUS.get(code, 500))
+
+
+def _grpc_channel(target: str):
+    grpc, _ = grpc_modules()
+    options = [("grpc.max_receive_message_length", -1), ("grpc.max_send_message_length", -1)]
+    return grpc.aio.insecure_channel(target, options=options)
+
+
+async def _one_grpc(
+    call,
+    request: bytes,
+    start: float,
+    results: list,
+    timeout: float,
+    on_error: Callable[[str, dict], None] | None = None,
+) -> None:
+    try:
+        await call(request, timeout=timeout)
+        kind = "ok"
+    except Exception as exc:  # grpc's own error type, looked up once there is one
+        if not isinstance(exc, grpc_modules()[0].aio.AioRpcError):
+            raise
+        trailers = dict(exc.trailing_metadata() or ())
+        kind = grpc_outcome(exc.code().name, "vadv2-error-type" in trailers)
+        if on_error is not None:
+            on_error(kind, trailers)
+    results.append((time.perf_counter() - start, kind, None))
+
+
+async def run_open_grpc(
+    target: str,
+    requests: list[bytes],
+    rate: float,
+    duration: float,
+    max_requests: int,
+    timeout: float,
+    on_error: Callable[[str, dict], None] | None = None,
+) -> tuple[list, float]:
+    """run_open over one gRPC channel: serialised ModelInferRequests, sent as they are.
+    `on_error` sees each failed call's outcome and trailing metadata (retry-after, say)."""
+    results: list = []
+    n = min(int(rate * duration), max_requests)
+    async with _grpc_channel(target) as channel:
+        call = channel.unary_unary(MODEL_INFER)  # no serialisers: bytes in, bytes out
+        t0 = time.perf_counter()
+        tasks = []
+        for i in range(n):
+            scheduled = t0 + i / rate
+            delay = scheduled - time.perf_counter()
+            if delay > 0:
+                await asyncio.sleep(delay)
+            request = requests[i % len(requests)]
+            tasks.append(asyncio.create_task(_one_grpc(call, request, scheduled, results, timeout, on_error)))
+        await asyncio.gather(*tasks)
+        return results, time.perf_counter() - t0
+
+
+async def run_closed_grpc(
+    target: str, requests: list[bytes], concurrency: int, duration: float, max_requests: int, timeout: float
+) -> tuple[list, float]:
+    """run_closed over one gRPC channel (HTTP/2 streams side by side on one connection)."""
+    results: list = []
+    counter = iter(range(max_requests))
+    async with _grpc_channel(target) as channel:
+        call = channel.unary_unary(MODEL_INFER)
+        t0 = time.perf_counter()
+
+        async def worker() -> None:
+            for i in counter:
+                if time.perf_counter() - t0 > duration:
+                    return
+                await _one_grpc(call, requests[i % len(requests)], time.perf_counter(), results, timeout)
+
+        await asyncio.gather(*(worker() for _ in range(concurrency)))
+        return results, time.perf_counter() - t0
+
+
 def summarize(results: list, wall: float, offered: float | None) -> dict:
     lat = np.array([t for t, k, _ in results if k == "ok"]) * 1000
     errors: dict[str, int] = {}
@@ -249,7 +400,12 @@ def summarize(results: list, wall: float, offered: float | None) -> dict:
 
 def run_point(args, payloads: list, level: float) -> dict:
     before = scrape(args.url)
-    if args.mode == "open":
+    if args.transport == "grpc":
+        run, n = (run_open_grpc, level) if args.mode == "open" else (run_closed_grpc, int(level))
+        results, wall = asyncio.run(
+            run(args.grpc_target, payloads, n, args.duration, args.max_requests, args.timeout)
+        )
+    elif args.mode == "open":
         results, wall = asyncio.run(
             run_open(args.url, payloads, level, args.duration, args.max_requests, args.timeout)
         )
@@ -338,9 +494,21 @@ def main(argv: list[str] | None = None) -> int:
         help="closed loop: httpx (as the SDK) or bare HTTP/1.1 keep-alive connections, which leave the "
         "client library's own per-request cost out of the figures (default httpx)",
     )
+    p.add_argument(
+        "--transport",
+        choices=["http", "grpc"],
+        default="http",
+        help="POST /plan, or the same bodies as gRPC ModelInfer calls to the <model>_plan model "
+        "(needs the grpc extra; default http)",
+    )
+    p.add_argument(
+        "--grpc-target", default="127.0.0.1:8001", help="--transport grpc: host:port (default loopback :8001)"
+    )
     args = p.parse_args(argv)
     if args.client == "raw" and args.mode == "open":
         p.error("--client raw runs closed loops only (--mode closed)")
+    if args.client == "raw" and args.transport == "grpc":
+        p.error("--client raw is an HTTP client; --transport grpc sends prebuilt messages already")
     try:
         level_type = _positive if args.mode == "open" else _count
         levels = (
@@ -356,15 +524,27 @@ def main(argv: list[str] | None = None) -> int:
             'vadv2-loadtest: error: --plot needs matplotlib: pip install -e "clients[plot]"', file=sys.stderr
         )
         return 2
-    host = urlparse(args.url).hostname or ""
-    if not args.allow_remote and host not in ("127.0.0.1", "localhost", "::1"):
-        print(
-            f"vadv2-loadtest: error: {host} is not loopback; pass --allow-remote to load it", file=sys.stderr
-        )
-        return 2
+    if args.transport == "grpc":
+        try:
+            grpc_modules()
+        except ImportError as exc:
+            print(f"vadv2-loadtest: error: {exc}", file=sys.stderr)
+            return 2
+    hosts = [urlparse(args.url).hostname or ""]
+    if args.transport == "grpc":
+        hosts.append(urlparse(f"//{args.grpc_target}").hostname or "")
+    for host in hosts:
+        if not args.allow_remote and host not in ("127.0.0.1", "localhost", "::1"):
+            print(
+                f"vadv2-loadtest: error: {host} is not loopback; pass --allow-remote to load it",
+                file=sys.stderr,
+            )
+            return 2
     try:
         info = httpx.get(args.url + "/model", timeout=5).json()
         payloads = make_payloads(info, args.payload, args.data)
+        if args.transport == "grpc":
+            payloads = grpc_plan_requests(payloads, info["name"])
     except (httpx.HTTPError, OSError, ValueError, KeyError) as exc:
         print(f"vadv2-loadtest: error: {exc}", file=sys.stderr)
         return 2
@@ -382,6 +562,8 @@ def main(argv: list[str] | None = None) -> int:
         "mode": args.mode,
         "payload": args.payload,
         "client": args.client,
+        "transport": args.transport,
+        **({"grpc_target": args.grpc_target} if args.transport == "grpc" else {}),
         "duration_s": args.duration,
         "points": points,
     }

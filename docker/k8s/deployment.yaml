@@ -21,7 +21,7 @@ spec:
       containers:
         - name: vadv2-serve
           image: vadv2-serve:latest
-          ports: [{containerPort: 8000, name: http}]
+          ports: [{containerPort: 8000, name: http}, {containerPort: 8001, name: grpc}]
           env:
             - {name: VADV2_THREADS, value: "2"}
             - {name: VADV2_MAX_QUEUE_SIZE, value: "64"}
@@ -42,7 +42,7 @@ metadata:
   name: vadv2-serve
 spec:
   selector: {app: vadv2-serve}
-  ports: [{port: 80, targetPort: http, name: http}]
+  ports: [{port: 80, targetPort: http, name: http}, {port: 8001, targetPort: grpc, name: grpc}]
 ---
 apiVersion: autoscaling/v2
 kind: HorizontalPodAutoscaler

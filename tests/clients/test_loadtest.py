@@ -6,8 +6,8 @@ import sys
 import httpx
 import pytest
 from vadv2_client.client import _Call
+from vadv2_client.loadtest import grpc_outcome, run_closed_grpc, run_closed_raw, run_open_grpc
 from vadv2_client.loadtest import main as loadtest
-from vadv2_client.loadtest import run_closed_raw
 
 
 def test_open_and_closed_loop_reports(live_server, tiny_data, tmp_path):
@@ -136,3 +136,56 @@ def test_bad_load_levels_are_usage_errors_before_any_request(argv, message, caps
         loadtest(["--url", "http://127.0.0.1:9", *argv])
     assert exit_.value.code == 2
     assert message in capsys.readouterr().err
+
+
+def test_grpc_transport_closed_and_open_loops(live_server, tmp_path):
+    out = tmp_path / "grpc.json"
+    args = ["--url", live_server.url, "--transport", "grpc", "--grpc-target", live_server.grpc_url]
+    args += ["--mode", "closed", "--concurrency", "2", "--duration", "5", "--max-requests", "12"]
+    assert loadtest([*args, "--out", str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert report["transport"] == "grpc" and report["grpc_target"] == live_server.grpc_url
+    point = report["points"][0]
+    assert point["requests"] == point["ok"] == 12 and point["errors"] == {}
+    # The server's histograms saw the calls, as they see /plan's.
+    assert point["server"]["inference_planner_mean_ms"] > 0
+    args[args.index("closed")] = "open"
+    assert loadtest([*args, "--rate", "10", "--duration", "1", "--payload", "json", "--out", str(out)]) == 0
+    point = json.loads(out.read_text())["points"][0]
+    assert point["requests"] == point["ok"] == 10
+
+
+def test_grpc_statuses_count_as_their_http_twins():
+    assert grpc_outcome("RESOURCE_EXHAUSTED", True) == grpc_outcome("RESOURCE_EXHAUSTED", False) == "429"
+    assert grpc_outcome("UNAVAILABLE", True) == "503" and grpc_outcome("DEADLINE_EXCEEDED", True) == "504"
+    # Not sent by the server: the client's own deadline, or no server to talk to.
+    assert grpc_outcome("DEADLINE_EXCEEDED", False) == "timeout"
+    assert grpc_outcome("UNAVAILABLE", False) == "connection"
+    assert grpc_outcome("INVALID_ARGUMENT", True) == grpc_outcome("NOT_FOUND", True) == "4xx"
+    assert grpc_outcome("INTERNAL", True) == grpc_outcome("DATA_LOSS", True) == "5xx"
+
+
+def test_grpc_loops_count_refusals_and_lost_connections(live_server):
+    from tritonclient.grpc import service_pb2 as pb
+
+    unknown_model = pb.ModelInferRequest(model_name="other").SerializeToString()
+    results, _ = asyncio.run(run_closed_grpc(live_server.grpc_url, [unknown_model], 1, 10.0, 3, 5.0))
+    assert [kind for _, kind, _ in results] == ["4xx"] * 3
+    with socket.socket() as sock:  # a port nothing listens on
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    results, _ = asyncio.run(run_open_grpc(f"127.0.0.1:{port}", [unknown_model], 20.0, 0.1, 2, 5.0))
+    assert [kind for _, kind, _ in results] == ["connection"] * 2
+
+
+def test_grpc_transport_without_the_extra_names_it(monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "grpc", None)  # import grpc fails: not installed
+
+    def no_requests(*args, **kwargs):
+        raise AssertionError("the load test started without grpc")
+
+    monkeypatch.setattr(httpx, "get", no_requests)
+    assert loadtest(["--transport", "grpc", "--duration", "1"]) == 2
+    assert capsys.readouterr().err == (
+        'vadv2-loadtest: error: --transport grpc needs the grpc extra: pip install -e "clients[grpc]"\n'
+    )

@@ -179,6 +179,9 @@ def grouped(**groups) -> dict:
         ({"scene": grouped(agent={"tokens": []})}, "scene.agent.tokens", "expected 2 dimensions, got shape [0]"),
         ({"scene": grouped(map={"tokens": (tokens(4, 0) * 1e5).tolist()})}, "scene.map.tokens",
          "values beyond +-10000"),
+        # Checked as sent: float32 rounds 10000.0004 to 10000 and 1000.00003 to 1000.
+        ({"scene": grouped(map={"tokens": np.full((4, 32), 10000.0004).tolist()})}, "scene.map.tokens",
+         "values beyond +-10000"),
         ({"scene": grouped(agent={"tokens": tokens(4, 1).tolist(), "mask": [True] * 3})}, "scene.agent.mask",
          "expected shape (4,) to match the tokens, got [3]"),
         ({"scene": grouped(image=None)}, "scene", "expected exactly the groups ['map', 'agent', 'image']; got ['agent', 'map']"),
@@ -191,7 +194,9 @@ def grouped(**groups) -> dict:
         ({"scene_mask": [False] * 40}, "scene_mask", "goes with ungrouped scene_tokens"),
         ({"candidates": np.zeros((2, 5, 2)).tolist()}, "candidates", "expected shape (K, 6, 2) with K <= 256, got [2, 5, 2]"),
         ({"candidates": to_base64(np.zeros((T, 2), np.float32))}, "candidates", "expected 3 dimensions, got shape [6, 2]"),
-        ({"candidates": np.full((1, T, 2), 2000.0).tolist()}, "candidates", "coordinates beyond +-1000"),
+        ({"candidates": np.full((1, T, 2), 2000.0).tolist()}, "candidates", "values beyond +-1000"),
+        ({"candidates": np.full((1, T, 2), -1000.00003).tolist()}, "candidates", "values beyond +-1000"),
+        ({"navi": [1e39, 0, 0, 0, 0, 0]}, "navi", "values beyond the float32 range"),
         ({"previous_plan": np.zeros((3, 2)).tolist()}, "previous_plan", "expected (M, 3) rows of t, x, y with 1 <= M <= 64, got [3, 2]"),
         ({"previous_plan": np.full((2, 3), 5000.0).tolist()}, "previous_plan", "values beyond +-1000"),
         ({"previous_plan": [[0.5, 1.0, float("nan")]]}, "previous_plan", "contains NaN or Inf"),
@@ -203,6 +208,7 @@ def grouped(**groups) -> dict:
         ({"ego_state": {"speed": 1.0}}, "ego_state", "missing ['accel_x', 'accel_y', 'yaw_rate', 'steering']"),
         ({"ego_state": [1.0, 2.0]}, "ego_state", "expected 5 values"),
         ({"ego_state": [2e4, 0, 0, 0, 0]}, "ego_state", "values beyond +-10000"),
+        ({"ego_state": [0, 0, 0, 0, -10000.0004]}, "ego_state", "values beyond +-10000"),
     ],
 )  # fmt: skip
 def test_decode_refusals_name_the_field(info, settings, changes, field, fragment):

@@ -20,7 +20,8 @@ def test_arguments_split_into_deployment_options_and_replica_settings():
         "target_ongoing_requests": 2.0,
     }
     assert "num_replicas" not in options
-    assert env == {"VADV2_THREADS": "1", "VADV2_MAX_BATCH_SIZE": "2"}
+    # gRPC off in replicas: each would bind the same port.
+    assert env == {"VADV2_ALLOW_GRPC": "false", "VADV2_THREADS": "1", "VADV2_MAX_BATCH_SIZE": "2"}
     assert options["ray_actor_options"] == {"num_cpus": 1.0, "runtime_env": {"env_vars": env}}
     assert options["max_queued_requests"] == 32  # bounded: beyond it Ray's proxy answers 503
     assert deployment_options({"num_replicas": 2})[0]["num_replicas"] == 2

@@ -267,6 +267,61 @@ def test_openapi_documents_plan_and_errors(live_server):
     assert row["minItems"] == row["maxItems"] == info["scene_groups"][0]["d_model"]
 
 
+def document_accepts(spec: dict, component: str, value) -> bool:
+    """Whether `value` is valid against the served document's `component` schema."""
+    import jsonschema
+
+    root = {"$ref": f"#/components/schemas/{component}", "components": spec["components"]}
+    return jsonschema.Draft202012Validator(root).is_valid(value)
+
+
+def test_openapi_and_server_agree_on_the_scene_forms(live_server, info):
+    spec = httpx.get(live_server.url + "/openapi.json").json()
+    req = scene_request(info)
+    d = info["scene_groups"][0]["d_model"]
+    flat = np.zeros((sum(g["default_size"] for g in info["scene_groups"]), d)).tolist()
+    # null is absent, as for every optional field: both say so.
+    for nulls in ({"scene_tokens": None}, {"scene_mask": None}, {"scene_tokens": None, "scene_mask": None}):
+        assert document_accepts(spec, "PlanBody", {**req, **nulls}), nulls
+        assert post(live_server, {**req, **nulls}).status_code == 200, nulls
+    ungrouped = {**req, "scene": None, "scene_tokens": flat}
+    assert document_accepts(spec, "PlanBody", ungrouped)
+    assert post(live_server, ungrouped).status_code == 200
+    # Both forms at once: refused by both, the server naming the field.
+    both = {**req, "scene_tokens": flat}
+    assert not document_accepts(spec, "PlanBody", both)
+    r = post(live_server, both)
+    assert r.status_code == 422 and r.json()["error"]["field"] == "scene_tokens"
+    neither = {**req, "scene": None}
+    assert not document_accepts(spec, "PlanBody", neither) and post(live_server, neither).status_code == 422
+
+
+def test_openapi_and_server_agree_on_encoded_frames(live_server, info):
+    from PIL import Image
+
+    spec = httpx.get(live_server.url + "/openapi.json").json()
+    history, height, width = info["image_shape"]
+    base = {"navi": 0, "ego_state": [1.0, 0, 0, 0, 0]}
+    empty = {**base, "images": [""] * history}
+    assert not document_accepts(spec, "PlanBody", empty)
+    r = post(live_server, empty)
+    assert r.status_code == 422 and r.json()["error"]["field"] == "images[0]"
+    gif = base64.b64encode(b"GIF89a" + bytes(16)).decode()
+    assert not document_accepts(spec, "PlanBody", {**base, "images": [gif] * history})
+    buf = io.BytesIO()
+    Image.fromarray(np.zeros((height, width), np.uint8)).save(buf, format="PNG")
+    png = {**base, "images": [base64.b64encode(buf.getvalue()).decode()] * history}
+    assert document_accepts(spec, "PlanBody", png) and post(live_server, png).status_code == 200
+
+
+def test_openapi_bounds_are_json_schema_keywords(live_server):
+    spec = httpx.get(live_server.url + "/openapi.json").json()
+    # pydantic's own "ge" / "le" are no JSON Schema keywords: a validator ignores them.
+    assert not re.search(r'"(ge|le|gt|lt)":', json.dumps(spec))
+    shape = spec["components"]["schemas"]["B64Tensor"]["properties"]["shape"]["items"]
+    assert shape == {"type": "integer", "minimum": 0}
+
+
 def test_docs_load_swagger_ui_from_the_service_itself(live_server):
     """/docs works offline: its script and stylesheet are served by the service, not a CDN."""
     page = httpx.get(live_server.url + "/docs")

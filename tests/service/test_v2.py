@@ -104,3 +104,54 @@ def test_tritonclient_works_unchanged(live_server, info):
     np.testing.assert_allclose(
         probs, np.exp(logits) / np.exp(logits).sum(-1, keepdims=True), rtol=1e-4, atol=1e-6
     )
+
+
+def v2_json(info, **extra) -> dict:
+    inputs = [
+        {"name": k, "shape": list(v.shape), "datatype": V2_TYPES[v.dtype], "data": v.ravel().tolist()}
+        for k, v in v2_inputs(info, b=1).items()
+    ]
+    return {"inputs": inputs, **extra}
+
+
+def test_openapi_declares_the_requested_outputs_and_the_server_refuses_others(live_server, info):
+    spec = httpx.get(live_server.url + "/openapi.json").json()
+    schemas = spec["components"]["schemas"]
+    names = schemas["V2RequestedOutput"]["properties"]["name"]["enum"]
+    assert names == ["logits", "probabilities", "candidate_logits", "candidate_probabilities"]
+    assert schemas["V2OutputParameters"]["properties"]["binary_data"]["type"] == "boolean"
+    url = live_server.url + "/v2/models/vadv2/infer"
+    for outputs, field in (
+        ([{"name": ""}], "outputs.0.name"),
+        (
+            [{"name": "probabilities", "parameters": {"binary_data": "true"}}],
+            "outputs.0.parameters.binary_data",
+        ),
+    ):
+        r = httpx.post(url, json=v2_json(info, outputs=outputs))
+        assert r.status_code == 422 and r.json()["error"]["field"] == field, r.text
+    # Other parameters are the protocol's extensions, accepted as Triton accepts them.
+    ok = v2_json(
+        info, outputs=[{"name": "logits", "parameters": {"binary_data": False, "classification": 0}}]
+    )
+    assert httpx.post(url, json=ok).status_code == 200
+
+
+def test_openapi_declares_the_binary_extension_and_the_server_follows_it(live_server, info):
+    spec = httpx.get(live_server.url + "/openapi.json").json()
+    infer = spec["paths"]["/v2/models/{name}/infer"]["post"]
+    params = {p["name"]: p for p in infer["parameters"]}
+    header = params["Inference-Header-Content-Length"]
+    assert header["in"] == "header" and header["schema"] == {"type": "integer", "minimum": 0}
+    assert params["name"]["schema"]["enum"] == [info["name"]]
+    ok = infer["responses"]["200"]
+    assert {"application/json", "application/octet-stream"} <= set(ok["content"])
+    assert "Inference-Header-Content-Length" in ok["headers"]
+    # Raw tensors without the header that says where the JSON ends: refused naming the header.
+    arrays = v2_inputs(info, b=1)
+    r = httpx.post(
+        live_server.url + "/v2/models/vadv2/infer",
+        content=b"".join(v.tobytes() for v in arrays.values()),
+        headers={"content-type": "application/octet-stream"},
+    )
+    assert r.status_code == 400 and r.json()["error"]["field"] == "Inference-Header-Content-Length", r.text
