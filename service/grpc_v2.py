@@ -34,7 +34,7 @@ from .pipeline import PlanJob
 from .protocol import REQUEST_ID_MAX
 from .state import State
 from .tensors import element_count
-from .v2 import OUTPUTS, SERVER_NAME, SERVER_VERSION, V2_DTYPES, model_metadata, plan_jobs
+from .v2 import OUTPUTS, SERVER_NAME, SERVER_VERSION, input_dtype, model_metadata, plan_jobs
 
 log = logging.getLogger("vadv2.service")
 
@@ -140,13 +140,7 @@ def _inputs(req, max_elements: int) -> dict[str, np.ndarray]:
         )
     out = {}
     for i, t in enumerate(req.inputs):
-        if t.name in out:
-            raise InputError(t.name, "given twice; each input once")
-        dtype = V2_DTYPES.get(t.datatype)
-        if dtype is None:
-            raise InputError(
-                t.name, f"datatype {t.datatype!r} not supported; expected one of {sorted(V2_DTYPES)}"
-            )
+        dtype = input_dtype(out, t.name, t.datatype)
         shape = list(t.shape)
         count = element_count(t.name, shape, max_elements)
         field = CONTENTS.get(t.datatype)

@@ -214,16 +214,21 @@ def decode_v2_body(body: bytes, header_length: str | None, arrival: float, *, in
     return req.id, wanted, plan_jobs(info, settings, tensors, req.id, arrival, deadline)
 
 
+def input_dtype(seen: dict, name: str, datatype: str) -> str:
+    """The numpy type of an input's v2 datatype (HTTP and gRPC alike), refusing an input given
+    twice or a datatype the planner does not take."""
+    if name in seen:
+        raise InputError(name, "given twice; each input once")
+    dtype = V2_DTYPES.get(datatype)
+    if dtype is None:
+        raise InputError(name, f"datatype {datatype!r} not supported; expected one of {sorted(V2_DTYPES)}")
+    return dtype
+
+
 def _decode_inputs(req: V2InferRequest, binary: memoryview, max_elements: int) -> dict[str, np.ndarray]:
     out, offset = {}, 0
     for t in req.inputs:
-        if t.name in out:
-            raise InputError(t.name, "given twice; each input once")
-        dtype = V2_DTYPES.get(t.datatype)
-        if dtype is None:
-            raise InputError(
-                t.name, f"datatype {t.datatype!r} not supported; expected one of {sorted(V2_DTYPES)}"
-            )
+        dtype = input_dtype(out, t.name, t.datatype)
         count = element_count(t.name, t.shape, max_elements)
         size = (t.parameters or {}).get("binary_data_size")
         if size is not None:

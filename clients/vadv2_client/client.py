@@ -229,7 +229,34 @@ class _Base:
         return build_plan_body(**kwargs)
 
 
-class PlannerClient(_Base):
+class PlanCalls:
+    """plan() and plan_images() of the synchronous clients, over their transport's `_plan`."""
+
+    def _plan(self, fields: dict) -> Plan:
+        raise NotImplementedError
+
+    def plan(
+        self,
+        scene: Mapping[str, Any],
+        ego_state: Mapping[str, float] | Sequence[float],
+        navi: str | int = "follow_lane",
+        **options,
+    ) -> Plan:
+        """Plan from an encoded scene: {group: tokens (M, D) float32 or (tokens, mask (M,) bool)}."""
+        return self._plan(dict(scene=scene, ego_state=ego_state, navi=navi, **options))
+
+    def plan_images(
+        self,
+        images: Any,
+        ego_state: Mapping[str, float] | Sequence[float],
+        navi: str | int = "follow_lane",
+        **options,
+    ) -> Plan:
+        """Plan from sensor frames: a (history, H, W) uint8 array, or PNG/JPEG paths or bytes, oldest first."""
+        return self._plan(dict(images=images, ego_state=ego_state, navi=navi, **options))
+
+
+class PlannerClient(PlanCalls, _Base):
     """Synchronous client. Use as a context manager, or call close()."""
 
     def __init__(
@@ -270,33 +297,8 @@ class PlannerClient(_Base):
                 time.sleep(self._backoff(attempt, exc))
         raise AssertionError("unreachable")
 
-    def plan(
-        self,
-        scene: Mapping[str, Any],
-        ego_state: Mapping[str, float] | Sequence[float],
-        navi: str | int = "follow_lane",
-        **options,
-    ) -> Plan:
-        """Plan from an encoded scene: {group: tokens (M, D) float32 or (tokens, mask (M,) bool)}."""
-        return Plan.from_http(
-            self._send(
-                "POST", "/plan", self._body(dict(scene=scene, ego_state=ego_state, navi=navi, **options))
-            )
-        )
-
-    def plan_images(
-        self,
-        images: Any,
-        ego_state: Mapping[str, float] | Sequence[float],
-        navi: str | int = "follow_lane",
-        **options,
-    ) -> Plan:
-        """Plan from sensor frames: a (history, H, W) uint8 array, or PNG/JPEG paths or bytes, oldest first."""
-        return Plan.from_http(
-            self._send(
-                "POST", "/plan", self._body(dict(images=images, ego_state=ego_state, navi=navi, **options))
-            )
-        )
+    def _plan(self, fields: dict) -> Plan:
+        return Plan.from_http(self._send("POST", "/plan", self._body(fields)))
 
     def health(self) -> bool:
         return self._http.get(self.url + "/healthz").status_code == 200

@@ -9,13 +9,11 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Mapping, Sequence
-from typing import Any
 
 import grpc
 from tritonclient.grpc import service_pb2 as pb
 
-from .client import Plan, RetryPolicy, build_plan_body
+from .client import Plan, PlanCalls, RetryPolicy, build_plan_body
 from .errors import DeadlineExceededError, OverloadedError, PlannerError, ServerError, ValidationError
 
 SERVICE = "inference.GRPCInferenceService"
@@ -41,7 +39,7 @@ def _error(exc: grpc.RpcError, target: str) -> PlannerError:
     return kind(message, **kw)
 
 
-class GrpcPlannerClient:
+class GrpcPlannerClient(PlanCalls):
     """Synchronous gRPC client with PlannerClient's plan() and plan_images(). Use as a context
     manager, or call close()."""
 
@@ -93,26 +91,6 @@ class GrpcPlannerClient:
                     raise error from None
                 time.sleep(self.retry.delay(attempt, error.retry_after))
         raise AssertionError("unreachable")
-
-    def plan(
-        self,
-        scene: Mapping[str, Any],
-        ego_state: Mapping[str, float] | Sequence[float],
-        navi: str | int = "follow_lane",
-        **options,
-    ) -> Plan:
-        """Plan from an encoded scene: {group: tokens (M, D) float32 or (tokens, mask (M,) bool)}."""
-        return self._plan(dict(scene=scene, ego_state=ego_state, navi=navi, **options))
-
-    def plan_images(
-        self,
-        images: Any,
-        ego_state: Mapping[str, float] | Sequence[float],
-        navi: str | int = "follow_lane",
-        **options,
-    ) -> Plan:
-        """Plan from sensor frames: a (history, H, W) uint8 array, or PNG/JPEG paths or bytes, oldest first."""
-        return self._plan(dict(images=images, ego_state=ego_state, navi=navi, **options))
 
     def ready(self) -> bool:
         try:

@@ -24,7 +24,7 @@ import math
 import re
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from pathlib import Path
 from urllib.parse import urlparse
 
@@ -159,20 +159,26 @@ async def run_open(
     results: list = []
     n = min(int(rate * duration), max_requests)
     async with httpx.AsyncClient(limits=httpx.Limits(max_connections=1000)) as http:
-        t0 = time.perf_counter()
-        tasks = []
-        for i in range(n):
-            scheduled = t0 + i / rate
-            delay = scheduled - time.perf_counter()
-            if delay > 0:
-                await asyncio.sleep(delay)
-            tasks.append(
-                asyncio.create_task(
-                    _one(http, url, payloads[i % len(payloads)], scheduled, results, timeout, on_response)
-                )
-            )
-        await asyncio.gather(*tasks)
-        return results, time.perf_counter() - t0
+
+        def send(i: int, scheduled: float):
+            return _one(http, url, payloads[i % len(payloads)], scheduled, results, timeout, on_response)
+
+        return results, await _arrivals(rate, n, send)
+
+
+async def _arrivals(rate: float, n: int, send: Callable[[int, float], Awaitable[None]]) -> float:
+    """Starts send(i, scheduled time) for i < n at `rate` per second, whatever the answers do, and
+    returns the wall time once all have finished."""
+    t0 = time.perf_counter()
+    tasks = []
+    for i in range(n):
+        scheduled = t0 + i / rate
+        delay = scheduled - time.perf_counter()
+        if delay > 0:
+            await asyncio.sleep(delay)
+        tasks.append(asyncio.create_task(send(i, scheduled)))
+    await asyncio.gather(*tasks)
+    return time.perf_counter() - t0
 
 
 async def run_closed(
@@ -341,17 +347,11 @@ async def run_open_grpc(
     n = min(int(rate * duration), max_requests)
     async with _grpc_channel(target) as channel:
         call = channel.unary_unary(MODEL_INFER)  # no serialisers: bytes in, bytes out
-        t0 = time.perf_counter()
-        tasks = []
-        for i in range(n):
-            scheduled = t0 + i / rate
-            delay = scheduled - time.perf_counter()
-            if delay > 0:
-                await asyncio.sleep(delay)
-            request = requests[i % len(requests)]
-            tasks.append(asyncio.create_task(_one_grpc(call, request, scheduled, results, timeout, on_error)))
-        await asyncio.gather(*tasks)
-        return results, time.perf_counter() - t0
+
+        def send(i: int, scheduled: float):
+            return _one_grpc(call, requests[i % len(requests)], scheduled, results, timeout, on_error)
+
+        return results, await _arrivals(rate, n, send)
 
 
 async def run_closed_grpc(
