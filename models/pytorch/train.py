@@ -64,6 +64,20 @@ def lr_at(step: int, total: int, args) -> float:
     return args.lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(progress, 1.0))))
 
 
+def resolve_precision(precision: str, device: torch.device) -> str:
+    """auto -> bf16 where it is fast, else fp32. On a CPU without bf16 kernels (oneDNN's, which
+    need AVX-512) autocast emulates it: a training step took 40x as long on an AVX2-only Zen 3."""
+    if precision != "auto":
+        return precision
+    if device.type == "cuda":
+        return "bf16"
+    try:
+        native = bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        native = False
+    return "bf16" if native else "fp32"
+
+
 def autocast(args, device: torch.device):
     if args.precision == "bf16":
         return torch.autocast(device.type, dtype=torch.bfloat16)
@@ -210,6 +224,8 @@ def main(argv: list[str] | None = None) -> int:
         level=logging.INFO if rank == 0 else logging.WARNING, format="%(asctime)s %(levelname)s %(message)s"
     )
     torch.set_num_threads(args.threads or max((os.cpu_count() or 2) // world, 1))
+    args.precision = resolve_precision(args.precision, device)
+    log.info("autocast precision %s", args.precision)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     try:

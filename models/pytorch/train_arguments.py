@@ -82,9 +82,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )
     p.add_argument(
         "--precision",
-        choices=["bf16", "fp32"],
-        default="bf16",
-        help="autocast precision for the forward pass (default bf16)",
+        choices=["auto", "bf16", "fp32"],
+        default="auto",
+        help="autocast precision for the forward pass; auto: bf16 on a GPU or a CPU with bf16 kernels "
+        "(AVX-512, AMX), else fp32 (default auto)",
     )
     p.add_argument(
         "--val-samples",

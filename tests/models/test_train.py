@@ -162,3 +162,15 @@ def test_open_loop_report(tiny_data, tiny_run, tiny_baseline, tmp_path):
     assert all(isinstance(v, bool) for v in report["targets"].values())
     assert 0 <= report["vadv2"]["calibration"]["ece"] <= 1
     assert picture.stat().st_size > 1000
+
+
+def test_auto_precision_is_bf16_only_where_the_hardware_runs_it(monkeypatch):
+    from vadv2.models.train import resolve_precision
+
+    cpu, cuda = torch.device("cpu"), torch.device("cuda")
+    assert resolve_precision("fp32", cuda) == "fp32" and resolve_precision("bf16", cpu) == "bf16"
+    assert resolve_precision("auto", cuda) == "bf16"
+    # A CPU without oneDNN's bf16 kernels would emulate it (40x slower on an AVX2-only Zen 3).
+    for native, expected in ((False, "fp32"), (True, "bf16")):
+        monkeypatch.setattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda n=native: n)
+        assert resolve_precision("auto", cpu) == expected
