@@ -66,7 +66,7 @@ def lr_at(step: int, total: int, args) -> float:
 
 def resolve_precision(precision: str, device: torch.device) -> str:
     """auto -> bf16 where it is fast, else fp32. On a CPU without bf16 kernels (oneDNN's, which
-    need AVX-512) autocast emulates it: a training step took 40x as long on an AVX2-only Zen 3."""
+    need AVX-512) autocast emulates it: on an AVX2-only Zen 3 a training step took ~30x as long."""
     if precision != "auto":
         return precision
     if device.type == "cuda":

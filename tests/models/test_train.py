@@ -170,7 +170,7 @@ def test_auto_precision_is_bf16_only_where_the_hardware_runs_it(monkeypatch):
     cpu, cuda = torch.device("cpu"), torch.device("cuda")
     assert resolve_precision("fp32", cuda) == "fp32" and resolve_precision("bf16", cpu) == "bf16"
     assert resolve_precision("auto", cuda) == "bf16"
-    # A CPU without oneDNN's bf16 kernels would emulate it (40x slower on an AVX2-only Zen 3).
+    # A CPU without oneDNN's bf16 kernels would emulate it (~30x slower on an AVX2-only Zen 3).
     for native, expected in ((False, "fp32"), (True, "bf16")):
         monkeypatch.setattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda n=native: n)
         assert resolve_precision("auto", cpu) == expected
