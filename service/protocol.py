@@ -340,6 +340,12 @@ class V2TensorMeta(BaseModel):
     shape: list[int]
 
 
+class V2ServerMetadata(BaseModel):
+    name: str
+    version: str
+    extensions: list[str]
+
+
 class V2ModelMetadata(BaseModel):
     name: str
     versions: list[str]

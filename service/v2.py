@@ -35,6 +35,7 @@ from .protocol import (
     V2InferResponse,
     V2ModelMetadata,
     V2OutputName,
+    V2ServerMetadata,
     V2Tensor,
     V2TensorMeta,
 )
@@ -110,6 +111,10 @@ def build_router(get_state) -> APIRouter:
                 404, "not_found", f"unknown model {name!r}; this server serves {st.engine.info.name!r}"
             )
         return st.engine.info
+
+    @router.get("", response_model=V2ServerMetadata)
+    async def server_metadata() -> V2ServerMetadata:
+        return V2ServerMetadata(name=SERVER_NAME, version=SERVER_VERSION, extensions=["binary_tensor_data"])
 
     @router.get("/health/live", response_model=Health)
     async def live() -> Health:

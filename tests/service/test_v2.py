@@ -85,6 +85,8 @@ def test_tritonclient_works_unchanged(live_server, info):
     client = triton.InferenceServerClient(url=live_server.url.removeprefix("http://"))
     assert client.is_server_live() and client.is_server_ready() and client.is_model_ready("vadv2")
     assert client.get_model_metadata("vadv2")["name"] == "vadv2"
+    server = client.get_server_metadata()
+    assert server["name"] == "vadv2-serve" and "binary_tensor_data" in server["extensions"]
     arrays = v2_inputs(info, b=3, seed=2)
     inputs = []
     for k, v in arrays.items():
