@@ -23,6 +23,7 @@ set -euo pipefail
 ROOT=$(cd "$(dirname "$0")/.." && pwd)
 WORK=${VADV2_TEST_WORK:-/tmp/vadv2-test-image}
 PORT=${VADV2_TEST_PORT:-18000}
+GRPC_PORT=${VADV2_TEST_GRPC_PORT:-18001} # host networking: not the default 8001 a dev server may hold
 PROM_PORT=${VADV2_TEST_PROM_PORT:-19090}
 RAY_PORT=8000 # Ray Serve's proxy port under `serve run`
 BASE=localhost/vadv2-debian-python:bookworm
@@ -192,7 +193,7 @@ if want runtime; then
     start=$(date +%s.%N)
     # No systemd timers for the HEALTHCHECK here (--health-interval disable): the loop below runs
     # the image's HEALTHCHECK command itself with `podman healthcheck run`.
-    pm run -d --name vadv2-test-runtime --network host --health-interval disable -e VADV2_PORT="$PORT" -e VADV2_THRESHOLD_MAX=1 \
+    pm run -d --name vadv2-test-runtime --network host --health-interval disable -e VADV2_PORT="$PORT" -e VADV2_GRPC_PORT="$GRPC_PORT" -e VADV2_THRESHOLD_MAX=1 \
         "$IMAGE" >/dev/null 2>>"$WORK/podman.log"
     "${PROBE[@]}" ready "http://127.0.0.1:$PORT/readyz" 120 >/dev/null ||
         fail "runtime not ready: $(pm logs vadv2-test-runtime 2>&1 | tail -5)"
