@@ -34,13 +34,17 @@ class ServiceError(Exception):
         return cls(exc.status, exc.type, exc.message, exc.field)
 
 
+def bounded(text: str, limit: int = MAX_MESSAGE_CHARS) -> str:
+    """`text` cut to `limit` characters (it may quote client input), marked where cut."""
+    return text if len(text) <= limit else text[:limit] + "..."
+
+
 def error_response(
     status: int, type_: str, message: str, field=None, request_id=None, retry_after=None
 ) -> JSONResponse:
-    if len(message) > MAX_MESSAGE_CHARS:
-        message = message[:MAX_MESSAGE_CHARS] + "..."
-    if field is not None and len(field) > 200:
-        field = field[:200] + "..."
+    message = bounded(message)
+    if field is not None:
+        field = bounded(field, 200)
     body = ErrorEnvelope(
         error=ErrorBody(code=status, type=type_, message=message, field=field, request_id=request_id)
     )

@@ -29,7 +29,7 @@ from tritonclient.grpc import service_pb2 as pb
 from vadv2.contract.features import InputError
 
 from .decoding import SAFETENSORS, decode_plan_body
-from .errors import MAX_MESSAGE_CHARS, ServiceError
+from .errors import ServiceError, bounded
 from .pipeline import PlanJob
 from .protocol import REQUEST_ID_MAX
 from .state import State
@@ -180,7 +180,7 @@ def _details(exc: ServiceError) -> str:
     message = exc.message
     if exc.field and not message.startswith(exc.field):
         message = f"{exc.field}: {message}"
-    return message if len(message) <= MAX_MESSAGE_CHARS else message[:MAX_MESSAGE_CHARS] + "..."
+    return bounded(message)
 
 
 class InferenceService:
@@ -283,7 +283,7 @@ def _handler(service: InferenceService, rpc: str, method: str):
             status = exc.status
             metadata = [("vadv2-error-type", exc.type)]
             if exc.field:
-                metadata.append(("vadv2-error-field", exc.field[:200]))
+                metadata.append(("vadv2-error-field", bounded(exc.field, 200)))
             if exc.retry_after is not None:
                 metadata.append(("retry-after", str(max(1, round(exc.retry_after)))))
             await context.abort(
