@@ -20,11 +20,10 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
 
 from . import routes
-from .batcher import Batcher
-from .decoding import Decoder
+from .control import build_control_router
 from .docs import add_docs
 from .engine import Engine
-from .errors import ServiceError, error_response
+from .errors import ServiceError, documented, error_response, is_v2
 from .grpc_v2 import build_server as build_grpc_server
 from .protocol import (
     REQUEST_ID_MAX,
@@ -35,7 +34,7 @@ from .protocol import (
 )
 from .schema import served_paths, served_schema
 from .settings import Settings
-from .state import State, get_state
+from .state import SERVED_VERSION, State, get_state
 from .v2 import build_router
 
 log = logging.getLogger("vadv2.service")
@@ -44,23 +43,6 @@ UNINSTRUMENTED = {"/metrics", "/healthz", "/readyz", "/v2/health/live", "/v2/hea
 # Not an HTTP status a client sees: the client has gone. The disconnect handler answers with it so
 # Instrument counts the request as a disconnect, not under any status class.
 CLIENT_GONE = 499
-ERRORS = {
-    code: {"model": ErrorEnvelope, "description": text}
-    for code, text in {
-        400: "malformed body",
-        404: "unknown model",
-        413: "body too large",
-        415: "unsupported content type",
-        405: "method not allowed",
-        422: "invalid field",
-        429: "queue full (Retry-After)",
-        500: "internal error",
-        503: "not ready (Retry-After)",
-        504: "deadline exceeded before the request ran",
-    }.items()
-}
-
-
 INSTANCE_HEADER = b"x-vadv2-instance"
 
 
@@ -93,7 +75,10 @@ class Instrument:
         length = headers.get(b"content-length", b"")
         if length.isdigit() and int(length) > limit:
             response = error_response(
-                413, "payload_too_large", f"body of {int(length)} bytes exceeds the limit of {limit}"
+                413,
+                "payload_too_large",
+                f"body of {int(length)} bytes exceeds the limit of {limit}",
+                v2=is_v2(scope["path"]),
             )
             return await response(scope, receive, send)
         encoding = headers.get(b"content-encoding", b"").strip().lower()
@@ -104,6 +89,7 @@ class Instrument:
                 "unsupported_media_type",
                 f"content-encoding {encoding.decode('latin-1')!r} is not supported; send the body uncompressed",
                 "Content-Encoding",
+                v2=is_v2(scope["path"]),
             )
             return await response(scope, receive, send)
         status = 500
@@ -123,7 +109,7 @@ class Instrument:
         finally:
             if scope["path"] not in UNINSTRUMENTED and status != CLIENT_GONE:
                 self.state.metrics.request_duration.labels(
-                    self.route_label(scope), f"{status // 100}xx"
+                    self.route_label(scope), f"{status // 100}xx", SERVED_VERSION.get()
                 ).observe(time.perf_counter() - start)
 
 
@@ -148,9 +134,10 @@ def _document_bodies(app: FastAPI, state: State) -> None:
             js = adapter.json_schema(ref_template="#/components/schemas/{model}")
             components.update(js.pop("$defs", {}))
             components[name] = js
-        if state.engine is None:
+        snap = state.catalog.current
+        if snap is None or not snap.lineup.infos:
             return schema
-        info, settings = state.engine.info, state.settings
+        info, settings = snap.lineup.pick(None, None), state.settings
         served_schema(
             components,
             groups=info.groups,
@@ -186,7 +173,13 @@ def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(ServiceError)
     async def _service_error(request: Request, exc: ServiceError):
         return error_response(
-            exc.status, exc.type, exc.message, exc.field, header_request_id(request), exc.retry_after
+            exc.status,
+            exc.type,
+            exc.message,
+            exc.field,
+            header_request_id(request),
+            exc.retry_after,
+            is_v2(request.url.path),
         )
 
     @app.exception_handler(RequestValidationError)
@@ -199,6 +192,7 @@ def install_error_handlers(app: FastAPI) -> None:
             f"{loc}: {first['msg']}",
             loc or None,
             header_request_id(request),
+            v2=is_v2(request.url.path),
         )
 
     @app.exception_handler(StarletteHTTPException)
@@ -211,6 +205,7 @@ def install_error_handlers(app: FastAPI) -> None:
             f"{request.method} {request.url.path}: {exc.detail}",
             None,
             header_request_id(request),
+            v2=is_v2(request.url.path),
         )
         response.headers.update(exc.headers or {})  # Allow, for a 405
         return response
@@ -235,43 +230,40 @@ def install_error_handlers(app: FastAPI) -> None:
         request_id = header_request_id(request) or uuid.uuid4().hex
         log.exception("internal error", extra={"request_id": request_id, "path": request.url.path})
         return error_response(
-            500, "internal_error", "internal error; the traceback is in the server log", None, request_id
+            500,
+            "internal_error",
+            "internal error; the traceback is in the server log",
+            None,
+            request_id,
+            v2=is_v2(request.url.path),
         )
 
 
+async def _poll(state: State) -> None:
+    """poll mode: the repository read again every repository_poll_s; a version that fails to
+    load is logged and left out, the others serve."""
+    while True:
+        await asyncio.sleep(state.settings.repository_poll_s)
+        try:
+            await state.catalog.reconcile()
+        except Exception:  # a poll must not end the polling
+            log.exception("repository poll failed")
+
+
 def create_app(settings: Settings | None = None, engine: Engine | None = None) -> FastAPI:
-    """`engine`: one already loaded (the CLI loads it first, to report a bad model directory in
-    one line); without it the lifespan loads settings.model_dir."""
+    """`engine`: model_dir already loaded (the CLI loads it first, to report a bad model
+    directory in one line); without it the lifespan loads what the settings name."""
     settings = settings or Settings()
     state = State(settings)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         start = time.perf_counter()
-        state.engine = engine or Engine.from_settings(settings)
-        warm = state.engine.warm_up(settings.warmup_runs)
-        info = state.engine.info
-        state.metrics.model_info.info(
-            {
-                "name": info.name,
-                "version": info.version,
-                "checksum": info.checksum,
-                "planner_variant": state.engine.planner_variant,
-                "execution_provider": state.engine.provider,
-            }
-        )
-        state.batcher = Batcher(
-            state.engine,
-            settings.max_batch_size,
-            settings.max_queue_delay_ms,
-            settings.max_queue_size,
-            on_batch=state.on_batch,
-            on_expired=state.on_expired,
-            on_dropped=state.on_dropped,
-        )
-        state.batcher.start()
-        state.decoder = Decoder(info, settings)
-        await asyncio.to_thread(state.decoder.warm_up)
+        await state.catalog.start(preloaded=engine)
+        snap = state.catalog.current
+        poller = None
+        if settings.model_control_mode == "poll":
+            poller = asyncio.create_task(_poll(state))
         grpc_server = None
         if settings.allow_grpc:
             grpc_server = build_grpc_server(state)
@@ -279,26 +271,27 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
         state.startup_seconds = time.perf_counter() - start
         state.ready = True
         log.info(
-            "serving %s v%s (%s planner on %s) from %s on HTTP %s:%d%s (warm-up %.2f s, ready in %.2f s)",
-            info.name,
-            info.version,
-            state.engine.planner_variant,
-            state.engine.provider,
-            settings.model_dir,
+            "serving %s from %s on HTTP %s:%d%s (ready in %.2f s)",
+            ", ".join(
+                f"{s.info.name} v{s.info.version} ({s.role}, {s.engine.planner_variant} planner on "
+                f"{s.engine.provider})"
+                for s in snap.served.values()
+            ),
+            settings.model_repository or settings.model_dir,
             settings.host,
             settings.port,
             f" and gRPC :{settings.grpc_port}" if settings.allow_grpc else "",
-            warm,
             state.startup_seconds,
         )
         yield
         state.ready = False
+        if poller is not None:
+            poller.cancel()
         if grpc_server is not None:
             # New calls are refused from here; the ones in flight finish first (SIGTERM drains
             # gRPC as uvicorn drains HTTP).
             await grpc_server.stop(grace=30.0)
-        await asyncio.to_thread(state.batcher.drain, 30.0)
-        await asyncio.to_thread(state.decoder.close)
+        await state.catalog.close()
 
     # docs_url=None: add_docs serves /docs from local files (FastAPI's loads from a CDN). ReDoc
     # is off: no installed package bundles its script, so FastAPI's /redoc is blank offline.
@@ -306,7 +299,7 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
         title="vadv2-serve",
         version="0.1.0",
         lifespan=lifespan,
-        responses=ERRORS,
+        responses=documented(ErrorEnvelope),
         docs_url=None,
         redoc_url=None,
         description="VADv2 probabilistic planning over onnxruntime. Frames: ego, x forward, y left, metres, seconds.",
@@ -318,6 +311,7 @@ def create_app(settings: Settings | None = None, engine: Engine | None = None) -
     install_error_handlers(app)
     app.include_router(routes.router)
     app.include_router(build_router(get_state))
+    app.include_router(build_control_router(get_state))
     _document_bodies(app, state)
 
     return app

@@ -161,6 +161,9 @@ class Batcher:
     def start(self) -> None:
         self._thread.start()
 
+    def running(self) -> bool:
+        return self._thread.is_alive() and not self._stop.is_set()
+
     def depth(self) -> int:
         return self.queued() + self.in_flight
 

@@ -172,12 +172,24 @@ def main(argv: list[str] | None = None) -> int:
     import uvicorn
 
     from .app import create_app
-    from .engine import Engine, ModelDirError
+    from .engine import Engine, ModelDirError, load_manifest
+    from .versions import Catalog
 
-    # Loaded here, not in the lifespan: a bad model directory is one line and status 2, as a
-    # missing one is, instead of a traceback in uvicorn's lifespan log.
+    # Loaded (or, from a repository, checked) here, not in the lifespan: a bad model directory is
+    # one line and status 2, as a missing one is, instead of a traceback in uvicorn's lifespan log.
+    engine = None
     try:
-        engine = Engine.from_settings(settings)
+        if settings.model_repository is None:
+            engine = Engine.from_settings(settings)
+        else:
+            wanted = Catalog(settings, None, None).wanted()
+            if not wanted:
+                raise ModelDirError(
+                    f"{settings.model_repository}: no <name>/<version>/ folder matches version_policy "
+                    f"{settings.version_policy}"
+                )
+            for path, _ in wanted.values():
+                load_manifest(path)
     except ModelDirError as exc:
         print(f"vadv2-serve: error: {exc}", file=sys.stderr)  # noqa: T201
         return 2

@@ -7,10 +7,11 @@ Decoding a large body (JSON parse, base64, PNG, pydantic validation, array check
 holds the GIL: json.loads alone takes ~300 ms on a 16 MB nested-list body and does not let another
 thread run meanwhile, so a thread pool would still stall /healthz. Bodies over
 inline_decode_bytes therefore go to a small pool of worker processes (`Decoder`); each worker
-holds the model's ModelInfo and the settings, handed over once by the pool initializer. Small
+holds the served versions' Lineup and the settings, handed over once by the pool initializer (a
+change of versions starts a new pool beside the old one). Small
 bodies decode in the server process, where a decode costs less than the hand-over would.
 
-The decoders are plain functions of (body, ..., info, settings) that raise InputError (picklable,
+The decoders are plain functions of (body, ..., lineup, settings) that raise InputError (picklable,
 so a worker's 4xx reaches the handler intact).
 """
 
@@ -33,6 +34,7 @@ from vadv2.contract.features import InputError
 
 from .engine import ModelInfo
 from .errors import ServiceError
+from .lineup import Lineup
 from .pipeline import PlanJob, decode
 from .protocol import PLAN_FORMS, PlanBody, PlanRequest
 from .settings import Settings
@@ -43,7 +45,7 @@ log = logging.getLogger("vadv2.service")
 SAFETENSORS = "application/x-safetensors"
 T = TypeVar("T")
 _PLAN_BODY = TypeAdapter(PlanBody)
-_worker: tuple[ModelInfo, Settings] | None = None  # set in each worker process by _init_worker
+_worker: tuple[Lineup, Settings] | None = None  # set in each worker process by _init_worker
 
 
 class BodyBudget:
@@ -209,9 +211,17 @@ def tensor_names(info: ModelInfo) -> set[str]:
 
 
 def decode_plan_body(
-    body: bytes, ctype: str, arrival: float, *, info: ModelInfo, settings: Settings
+    body: bytes,
+    ctype: str,
+    arrival: float,
+    name: str | None = None,
+    version: str = "",
+    *,
+    lineup: Lineup,
+    settings: Settings,
 ) -> PlanJob:
-    """A /plan body (JSON or safetensors) -> a PlanJob, or InputError."""
+    """A /plan body (JSON or safetensors) -> a PlanJob for the version it names (its model_version,
+    or `version`: a gRPC call's), or InputError."""
     if ctype == "application/json":
         try:
             # Parsed and validated in one pass by pydantic's own parser: half the time of
@@ -220,9 +230,11 @@ def decode_plan_body(
             req = _PLAN_BODY.validate_json(body[3:] if body.startswith(b"\xef\xbb\xbf") else body)
         except ValidationError as exc:
             raise validation_error(exc) from None
-        return decode(req, {}, info, settings, arrival)
+        return _decode_for(req, {}, lineup, settings, arrival, name, version)
     if ctype == SAFETENSORS:
-        tensors, metadata = read_safetensors(body, tensor_names(info), max_elements=settings.max_body_bytes)
+        # Any served version's names: a version's own are checked when its groups are read.
+        names = set().union(*(tensor_names(i) for vs in lineup.infos.values() for i in vs.values()))
+        tensors, metadata = read_safetensors(body, names, max_elements=settings.max_body_bytes)
         fields = {}
         for key, text in metadata.items():
             try:
@@ -235,20 +247,32 @@ def decode_plan_body(
             req = PlanRequest.model_validate(fields)
         except ValidationError as exc:
             raise validation_error(exc) from None
-        return decode(req, tensors, info, settings, arrival)
+        return _decode_for(req, tensors, lineup, settings, arrival, name, version)
     raise InputError(
         None, f"content-type {ctype!r}; send application/json or {SAFETENSORS}", 415, "unsupported_media_type"
     )
 
 
-def _init_worker(info: ModelInfo, settings: Settings) -> None:
+def _decode_for(req, tensors, lineup: Lineup, settings, arrival, name, version) -> PlanJob:
+    if version and req.model_version and version != req.model_version:
+        raise InputError(
+            "model_version",
+            f"the body names version {req.model_version!r} and the call {version!r}; name one",
+        )
+    info = lineup.pick(name, version or req.model_version)
+    job = decode(req, tensors, info, settings, arrival)
+    job.model, job.version = info.name, info.version
+    return job
+
+
+def _init_worker(lineup: Lineup, settings: Settings) -> None:
     global _worker
-    _worker = (info, settings)
+    _worker = (lineup, settings)
 
 
 def _in_worker(fn: Callable, args: tuple):
-    info, settings = _worker
-    return fn(*args, info=info, settings=settings)
+    lineup, settings = _worker
+    return fn(*args, lineup=lineup, settings=settings)
 
 
 class Decoder:
@@ -256,8 +280,8 @@ class Decoder:
     most max_decode_queue large bodies wait or decode at once (each holds up to max_body_bytes);
     beyond that the request is refused with 429."""
 
-    def __init__(self, info: ModelInfo, settings: Settings):
-        self.info, self.settings = info, settings
+    def __init__(self, lineup: Lineup, settings: Settings):
+        self.lineup, self.settings = lineup, settings
         self.pending = 0
         self.pool = self._start()
 
@@ -267,7 +291,7 @@ class Decoder:
             self.settings.decode_workers,
             mp_context=multiprocessing.get_context("spawn"),
             initializer=_init_worker,
-            initargs=(self.info, self.settings),
+            initargs=(self.lineup, self.settings),
         )
 
     def warm_up(self) -> None:

@@ -140,9 +140,9 @@ class Engine:
         self.encoder_outputs = [o.name for o in self.encoder.get_outputs()]
 
     @classmethod
-    def from_settings(cls, settings: Settings) -> Engine:
+    def from_settings(cls, settings: Settings, model_dir: Path | None = None) -> Engine:
         return cls(
-            settings.model_dir,
+            model_dir or settings.model_dir,
             settings.intra_op_threads,
             settings.planner_variant,
             settings.max_batch_size,

@@ -32,7 +32,7 @@ from .decoding import SAFETENSORS, decode_plan_body
 from .errors import ServiceError, bounded
 from .pipeline import PlanJob
 from .protocol import REQUEST_ID_MAX
-from .state import State
+from .state import SERVED_VERSION, State
 from .tensors import element_count
 from .v2 import OUTPUTS, SERVER_NAME, SERVER_VERSION, input_dtype, model_metadata, plan_jobs
 
@@ -61,16 +61,17 @@ STATUS = {
 }
 
 
-def decode_grpc_infer(body: bytes, arrival: float, deadline: float, *, info, settings):
+def decode_grpc_infer(body: bytes, arrival: float, deadline: float, *, lineup, settings):
     """A serialised ModelInferRequest -> (request id, requested outputs, one PlanJob per batch
     row). Runs in a decode worker for large messages."""
     try:
         req = pb.ModelInferRequest.FromString(body)
     except DecodeError:
         raise InputError(None, "the message is not a ModelInferRequest", 400, "bad_request") from None
-    check_model(info, req.model_name, req.model_version)
-    if req.model_name != info.name:
-        return None, None, [_plan_job(req, arrival, deadline, info, settings)]
+    name, plan = resolve(lineup, req.model_name)
+    if plan:
+        return None, None, [_plan_job(req, name, arrival, deadline, lineup, settings)]
+    info = lineup.pick(name, req.model_version)
     if len(req.id) > REQUEST_ID_MAX:
         raise InputError("id", f"at most {REQUEST_ID_MAX} characters")
     wanted = [o.name for o in req.outputs] or list(OUTPUTS)
@@ -82,27 +83,25 @@ def decode_grpc_infer(body: bytes, arrival: float, deadline: float, *, info, set
     return request_id, wanted, plan_jobs(info, settings, tensors, request_id, arrival, deadline)
 
 
-def check_model(info, name: str, version: str) -> None:
-    if name not in (info.name, plan_model(info.name)):
+def resolve(lineup, name: str) -> tuple[str, bool]:
+    """(the served model, whether `name` is its /plan model), or a 404 InputError."""
+    if name not in lineup.infos and name.endswith(PLAN_SUFFIX) and name[: -len(PLAN_SUFFIX)] in lineup.infos:
+        return name[: -len(PLAN_SUFFIX)], True
+    if name not in lineup.infos and lineup.infos:
+        served = sorted(lineup.infos) + [plan_model(n) for n in sorted(lineup.infos)]
         raise InputError(
-            "model_name",
-            f"unknown model {name!r}; this server serves {info.name!r} and {plan_model(info.name)!r}",
-            404,
-            "not_found",
+            "model_name", f"unknown model {name!r}; this server serves {served}", 404, "not_found"
         )
-    if version not in ("", info.version):
-        raise InputError(
-            "model_version",
-            f"{name} has no version {version!r}; it serves {info.version!r}",
-            404,
-            "not_found",
-        )
+    return name, False
+
+
+PLAN_SUFFIX = "_plan"
 
 
 def plan_model(name: str) -> str:
     """The /plan request as an OIP model: one BYTES input `request` (the /plan body), one BYTES
     output `response` (the /plan response's JSON), so a gRPC caller gets what /plan answers."""
-    return f"{name}_plan"
+    return f"{name}{PLAN_SUFFIX}"
 
 
 def _bytes_element(raw: bytes) -> bytes:
@@ -112,7 +111,7 @@ def _bytes_element(raw: bytes) -> bytes:
     return raw[4:]
 
 
-def _plan_job(req, arrival: float, deadline: float, info, settings) -> PlanJob:
+def _plan_job(req, name: str, arrival: float, deadline: float, lineup, settings) -> PlanJob:
     names = [t.name for t in req.inputs]
     if names != ["request"] or req.inputs[0].datatype != "BYTES" or list(req.inputs[0].shape) != [1]:
         raise InputError(
@@ -126,7 +125,7 @@ def _plan_job(req, arrival: float, deadline: float, info, settings) -> PlanJob:
         raise InputError("request", "needs its one element in raw_input_contents or contents.bytes_contents")
     param = req.parameters.get("content_type")
     ctype = param.string_param if param is not None else SAFETENSORS
-    job = decode_plan_body(body, ctype, arrival, info=info, settings=settings)
+    job = decode_plan_body(body, ctype, arrival, name, req.model_version, lineup=lineup, settings=settings)
     job.deadline = min(job.deadline, deadline)  # the call's deadline bounds the body's deadline_ms
     return job
 
@@ -190,14 +189,15 @@ class InferenceService:
         self.state = state
 
     def _info(self, name: str, version: str = ""):
-        if self.state.engine is None:
+        """(the snapshot, the version's info, whether `name` is the /plan model)."""
+        snap = self.state.catalog.current
+        if snap is None:
             raise ServiceError(503, "not_ready", "model is loading", retry_after=1)
-        info = self.state.engine.info
         try:
-            check_model(info, name, version)
+            model, plan = resolve(snap.lineup, name)
+            return snap, snap.lineup.pick(model, version), plan
         except InputError as exc:
             raise ServiceError.from_input(exc) from None
-        return info
 
     async def server_live(self, request, context):
         return pb.ServerLiveResponse(live=True)
@@ -213,17 +213,18 @@ class InferenceService:
         return pb.ServerMetadataResponse(name=SERVER_NAME, version=SERVER_VERSION, extensions=[])
 
     async def model_metadata(self, request, context):
-        info = self._info(request.name, request.version)
-        if request.name == plan_model(info.name):
+        snap, info, plan = self._info(request.name, request.version)
+        versions = [request.version] if request.version else list(snap.lineup.infos[info.name])
+        if plan:
             tensor = pb.ModelMetadataResponse.TensorMetadata
             return pb.ModelMetadataResponse(
                 name=request.name,
-                versions=[info.version],
+                versions=versions,
                 platform="vadv2_plan",
                 inputs=[tensor(name="request", datatype="BYTES", shape=[1])],
                 outputs=[tensor(name="response", datatype="BYTES", shape=[1])],
             )
-        meta = model_metadata(info)
+        meta = model_metadata(info, versions)
         return pb.ModelMetadataResponse(
             name=meta.name,
             versions=meta.versions,
@@ -237,18 +238,19 @@ class InferenceService:
         st = self.state
         remaining = context.time_remaining()  # None: the caller set no deadline
         deadline = arrival + (st.settings.deadline_ms / 1000.0 if remaining is None else remaining)
-        request_id, wanted, jobs = await st.decode(body, decode_grpc_infer, arrival, deadline)
-        info = st.engine.info
-        if wanted is None:  # the /plan model
-            [(row, started)] = await st.run(None, jobs, "scene")
-            answer = st.answer(jobs[0], row, started).model_dump_json(exclude_none=True).encode()
-            resp = pb.ModelInferResponse(
-                model_name=plan_model(info.name), model_version=info.version, id=jobs[0].request_id
-            )
-            resp.outputs.add(name="response", datatype="BYTES", shape=[1])
-            resp.raw_output_contents.append(len(answer).to_bytes(4, "little") + answer)
-            return resp
-        rows = [row for row, _ in await st.run(None, jobs, "inputs")]
+        with st.hold() as snap:
+            request_id, wanted, jobs = await st.decode(body, snap, decode_grpc_infer, arrival, deadline)
+            info = snap.get(jobs[0].model, jobs[0].version).info
+            if wanted is None:  # the /plan model
+                [(row, started)] = await st.run(None, snap, jobs, "scene")
+                answer = st.answer(snap, jobs[0], row, started).model_dump_json(exclude_none=True).encode()
+                resp = pb.ModelInferResponse(
+                    model_name=plan_model(info.name), model_version=info.version, id=jobs[0].request_id
+                )
+                resp.outputs.add(name="response", datatype="BYTES", shape=[1])
+                resp.raw_output_contents.append(len(answer).to_bytes(4, "little") + answer)
+                return resp
+            rows = [row for row, _ in await st.run(None, snap, jobs, "inputs")]
         outputs = {k: np.stack([r[k] for r in rows]) for k in OUTPUTS}
         return _encode(info, request_id, outputs, wanted)
 
@@ -305,7 +307,7 @@ def _handler(service: InferenceService, rpc: str, method: str):
             )
         finally:
             if rpc not in UNTIMED and status != 499:
-                metrics.request_duration.labels(route, f"{status // 100}xx").observe(
+                metrics.request_duration.labels(route, f"{status // 100}xx", SERVED_VERSION.get()).observe(
                     time.perf_counter() - start
                 )
 

@@ -47,6 +47,8 @@ class PlanJob:
     timings: dict[str, float] = field(default_factory=dict)
     previous_plan: np.ndarray | None = None  # (M, 3) float32 rows of (t s from now, x, y), ego frame
     consistency_weight: float = 0.0
+    model: str = ""  # the served model and version the job was decoded for
+    version: str = ""
 
     @property
     def num_candidates(self) -> int:

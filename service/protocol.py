@@ -92,6 +92,12 @@ class PlanOptions(Request):
     request_id: str | None = Field(
         None, max_length=REQUEST_ID_MAX, description="echoed in the response and logs; generated when absent"
     )
+    model_version: str | None = Field(
+        None,
+        min_length=1,
+        max_length=64,
+        description="the served version to plan with (GET /model lists them); absent: the newest serving one",
+    )
     consistency_weight: Number | None = Field(
         None,
         ge=0,
@@ -252,6 +258,17 @@ class ErrorEnvelope(BaseModel):
     error: ErrorBody
 
 
+class V2Error(BaseModel):
+    """The envelope on /v2 routes, in the Open Inference Protocol's form: `error` is the message
+    (tritonclient and KServe clients read it as a string); the envelope's other fields beside it."""
+
+    error: str
+    code: int = Field(description="HTTP status")
+    type: str
+    field: str | None = None
+    request_id: str | None = None
+
+
 class GroupSpec(BaseModel):
     name: str
     default_size: int
@@ -280,10 +297,66 @@ class ModelSummary(BaseModel):
         description="the exporter's figures: each graph against PyTorch, and the variants' gate checks"
     )
     vocabulary: list | None = Field(None, description="(N, T, 2) trajectories, with ?vocabulary=true")
+    versions: list[VersionSummary] = Field(description="every served version of this model")
+
+
+class VersionSummary(BaseModel):
+    version: str
+    checksum: str
+    role: Literal["serving", "shadow"] = Field(
+        description="serving: takes requests that name no version when newest; shadow: plans beside the primary"
+    )
+    default: bool = Field(description="answers requests that name no version")
+    planner_variant: str
+    load_seconds: float = Field(description="verification, session creation and warm-up")
 
 
 class Health(BaseModel):
     status: str
+
+
+class ShadowSummary(BaseModel):
+    """The shadow version against the primary over the requests both planned since the pair was set."""
+
+    model_name: str
+    primary_version: str | None
+    shadow_version: str | None
+    compared: int = Field(description="requests both versions planned")
+    dropped: dict[str, int] = Field(
+        description="shadow requests not run: load (the primary had work queued, or the shadow queue was full), "
+        "incompatible (the versions take different inputs)"
+    )
+    failed: int = Field(description="shadow requests that raised or gave non-finite scores")
+    top1_agreement: float | None = Field(
+        description="share of requests whose top-1 trajectories are the same"
+    )
+    top5_overlap: float | None = Field(description="mean share of the shadow's top 5 in the primary's top 5")
+    mean_abs_top1_p_delta: float | None = Field(description="mean |top-1 probability, primary - shadow|")
+    decision_flip_rate: float | None = Field(
+        description="share of requests whose learned/fallback decision differs"
+    )
+    mean_top1_distance_m: float | None = Field(description="mean waypoint distance between the top-1 plans")
+    latency_p50_ms: float | None = Field(description="shadow queue + run time, last 1024 requests")
+    latency_p99_ms: float | None
+
+
+class RepositoryIndexEntry(BaseModel):
+    """One version folder of the repository (Triton's index entry)."""
+
+    name: str
+    version: str
+    state: Literal["READY", "UNAVAILABLE"]
+    reason: str = ""
+
+
+class RepositoryLoadParameters(BaseModel):
+    model_config = {"extra": "allow"}  # tritonclient's config/file parameters: refused by name below
+
+    unload_dependents: bool = False
+
+
+class RepositoryRequest(BaseModel):
+    parameters: RepositoryLoadParameters | None = None
 
 
 # Open Inference Protocol v2 (KServe / Triton) -------------------------------------------------

@@ -10,9 +10,11 @@ from fastapi import APIRouter, Query, Request
 from fastapi.responses import Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
+from vadv2.contract.features import InputError
+
 from .decoding import SAFETENSORS, decode_plan_body
 from .errors import ServiceError, error_response
-from .protocol import GroupSpec, Health, ModelSummary, PlanResponse
+from .protocol import GroupSpec, Health, ModelSummary, PlanResponse, VersionSummary
 from .state import StateDep
 
 log = logging.getLogger("vadv2.service")
@@ -41,9 +43,10 @@ async def plan(request: Request, st: StateDep) -> Response:
     """Plan from an encoded scene or from sensor images."""
     arrival = time.monotonic()
     ctype = request.headers.get("content-type", "application/json").split(";")[0].strip().lower()
-    job = await st.decode(request, decode_plan_body, ctype, arrival)
-    [(row, started)] = await st.run(request, [job], "scene")
-    response = st.answer(job, row, started)
+    with st.hold() as snap:
+        job = await st.decode(request, snap, decode_plan_body, ctype, arrival)
+        [(row, started)] = await st.run(request, snap, [job], "scene")
+        response = st.answer(snap, job, row, started)
     # Serialised here, once: returning the model would make FastAPI validate it again.
     return Response(response.model_dump_json(exclude_none=True), media_type="application/json")
 
@@ -56,8 +59,9 @@ async def healthz() -> Health:
 
 @router.get("/readyz", response_model=Health)
 async def readyz(st: StateDep):
-    """Readiness: the model is loaded and warmed up."""
-    if not st.ready:
+    """Readiness: a version of the /plan model is loaded and warmed up."""
+    snap = st.catalog.current
+    if not st.ready or snap is None or not snap.lineup.infos:
         return error_response(503, "not_ready", "model is loading or shutting down", retry_after=1)
     return Health(status="ready")
 
@@ -66,12 +70,34 @@ async def readyz(st: StateDep):
 async def model(
     st: StateDep,
     vocabulary: Annotated[bool, Query(description="include the (N, T, 2) vocabulary")] = False,
+    version: Annotated[
+        str | None, Query(description="a served version (default: the one /plan uses)")
+    ] = None,
 ):
-    """The served model: identity, inputs and their units, and optionally the vocabulary."""
-    if st.engine is None:
+    """The /plan model: its served versions, and one version's identity, inputs and their units,
+    and optionally vocabulary."""
+    snap = st.catalog.current
+    if snap is None:
         raise ServiceError(503, "not_ready", "model is loading", retry_after=1)
-    info = st.engine.info
+    try:
+        info = snap.lineup.pick(None, version, "version")
+    except InputError as exc:
+        raise ServiceError.from_input(exc) from None
+    served = snap.get(info.name, info.version)
     m = info.manifest
+    default = snap.lineup.defaults[info.name]
+    versions = [
+        VersionSummary(
+            version=v,
+            checksum=s.info.checksum,
+            role=s.role,
+            default=v == default,
+            planner_variant=s.engine.planner_variant,
+            load_seconds=round(s.load_seconds, 3),
+        )
+        for v in snap.lineup.infos[info.name]
+        for s in [snap.get(info.name, v)]
+    ]
     return ModelSummary(
         name=info.name,
         version=info.version,
@@ -86,15 +112,15 @@ async def model(
         config=m.config.to_dict(),
         planner_inputs=m.planner.inputs,
         encoder_inputs=m.encoder.inputs,
-        planner_variant=st.engine.planner_variant,
-        execution_provider=st.engine.provider,
+        planner_variant=served.engine.planner_variant,
+        execution_provider=served.engine.provider,
         parity=m.parity,
         vocabulary=info.vocabulary.tolist() if vocabulary else None,
+        versions=versions,
     )
 
 
 @router.get("/metrics", include_in_schema=False)
 async def metrics(st: StateDep):
-    if st.batcher is not None:
-        st.metrics.queue_depth.set(st.batcher.depth())
+    st.metrics.queue_depth.set(st.queue_depth())
     return Response(generate_latest(st.metrics.registry), media_type=CONTENT_TYPE_LATEST)

@@ -7,10 +7,12 @@ import difflib
 import os
 from pathlib import Path
 
-from pydantic import Field, model_validator
+from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from vadv2.contract.manifest import DEFAULT_CONFIDENCE_THRESHOLD
+
+VERSION_POLICY = r"^(all|latest:[1-9][0-9]{0,3}|specific:[0-9]{1,9}(,[0-9]{1,9})*)$"
 
 
 def default_model_dir() -> Path:
@@ -32,6 +34,41 @@ class Settings(BaseSettings):
     grpc_port: int = Field(8001, ge=1, le=65535, description="gRPC port (Triton's)")
     model_dir: Path = Field(
         default_factory=default_model_dir, description="exported model directory (vadv2-export output)"
+    )
+    model_repository: Path | None = Field(
+        None,
+        description="serve DIR/<name>/<version>/ folders (vadv2-export --out DIR) by version_policy, instead of model_dir",
+    )
+    version_policy: str = Field(
+        "latest:1",
+        pattern=VERSION_POLICY,
+        description="versions of each repository model to serve: latest:N, all, or specific:7,8",
+    )
+    model_name: str | None = Field(
+        None, description="the repository model /plan serves (default: the first by name)"
+    )
+    model_control_mode: str = Field(
+        "none",
+        pattern="^(none|poll|explicit)$",
+        description="none: the versions found at start; poll: rescan the repository every repository_poll_s; "
+        "explicit: load and unload through /v2/repository",
+    )
+    repository_poll_s: float = Field(
+        15.0, gt=0, le=86400, description="seconds between repository scans in poll mode"
+    )
+    control_token: SecretStr | None = Field(
+        None,
+        description="bearer token the /v2/repository routes require; without one they answer loopback callers only",
+    )
+    shadow_version: str | None = Field(
+        None,
+        min_length=1,
+        max_length=64,
+        description="a repository version of the /plan model that plans every request off the response path, "
+        "for comparison (GET /v2/models/{name}/shadow)",
+    )
+    max_shadow_queue: int = Field(
+        4, ge=1, le=1024, description="shadow requests waiting at once, beyond which new ones are dropped"
     )
     planner_variant: str = Field(
         "auto",
@@ -122,7 +159,16 @@ class Settings(BaseSettings):
                 f"max_buffered_body_bytes={self.max_buffered_body_bytes} is below max_body_bytes="
                 f"{self.max_body_bytes}: a body the size limit allows could never be read"
             )
-        if not (self.model_dir / "manifest.json").is_file():
+        if self.model_repository is not None:
+            if "model_dir" in self.model_fields_set:
+                raise ValueError("give model_dir or model_repository, not both")
+            if not self.model_repository.is_dir():
+                raise ValueError(f"model_repository={self.model_repository} is not a directory")
+        elif self.model_control_mode != "none" or self.shadow_version:
+            raise ValueError(
+                "model_control_mode and shadow_version need model_repository: a model_dir is one version"
+            )
+        elif not (self.model_dir / "manifest.json").is_file():
             raise ValueError(
                 f"model_dir={self.model_dir} has no manifest.json: point it at a vadv2-export output directory"
             )

@@ -25,12 +25,14 @@ from vadv2.contract.dtypes import dtype_names
 from vadv2.contract.features import InputError
 
 from .decoding import parse_json, validation_error
-from .errors import ServiceError
+from .errors import ServiceError, documented
 from .pipeline import PlanJob, parse_array, parse_navi, parse_scene_group
 from .protocol import (
     MAX_COORD_M,
     MAX_INPUT_ABS,
     Health,
+    ShadowSummary,
+    V2Error,
     V2InferRequest,
     V2InferResponse,
     V2ModelMetadata,
@@ -101,20 +103,22 @@ def _shape(spec_shape: list) -> list[int]:
 
 
 def build_router(get_state) -> APIRouter:
-    router = APIRouter(prefix="/v2", tags=["open inference protocol v2"])
+    router = APIRouter(prefix="/v2", tags=["open inference protocol v2"], responses=documented(V2Error))
 
-    def check_model(st, name: str):
-        if st.engine is None:
+    def pick(st, name: str, version: str):
+        snap = st.catalog.current
+        if snap is None:
             raise ServiceError(503, "not_ready", "model is loading", retry_after=1)
-        if name != st.engine.info.name:
-            raise ServiceError(
-                404, "not_found", f"unknown model {name!r}; this server serves {st.engine.info.name!r}"
-            )
-        return st.engine.info
+        try:
+            return snap, snap.lineup.pick(name, version, "version")
+        except InputError as exc:
+            raise ServiceError.from_input(exc) from None
 
     @router.get("", response_model=V2ServerMetadata)
     async def server_metadata() -> V2ServerMetadata:
-        return V2ServerMetadata(name=SERVER_NAME, version=SERVER_VERSION, extensions=["binary_tensor_data"])
+        return V2ServerMetadata(
+            name=SERVER_NAME, version=SERVER_VERSION, extensions=["binary_tensor_data", "model_repository"]
+        )
 
     @router.get("/health/live", response_model=Health)
     async def live() -> Health:
@@ -126,23 +130,20 @@ def build_router(get_state) -> APIRouter:
             raise ServiceError(503, "not_ready", "model is loading or shutting down", retry_after=1)
         return Health(status="ready")
 
-    @router.get("/models/{name}", response_model=V2ModelMetadata)
-    async def metadata(name: str, request: Request) -> V2ModelMetadata:
-        return model_metadata(check_model(get_state(request), name))
+    def metadata_of(request: Request, name: str, version: str) -> V2ModelMetadata:
+        snap, info = pick(get_state(request), name, version)
+        return model_metadata(info, [version] if version else list(snap.lineup.infos[name]))
 
-    @router.get("/models/{name}/ready", response_model=Health)
-    async def model_ready(name: str, request: Request):
+    def ready_of(request: Request, name: str, version: str) -> Health:
         st = get_state(request)
-        check_model(st, name)
+        pick(st, name, version)
         if not st.ready:
             raise ServiceError(503, "not_ready", "model is loading or shutting down", retry_after=1)
         return Health(status="ready")
 
-    @router.post("/models/{name}/infer", response_model=V2InferResponse, openapi_extra=INFER_OPENAPI)
-    async def infer(name: str, request: Request):
+    async def infer_on(request: Request, name: str, version: str):
         arrival = time.monotonic()
         st = get_state(request)
-        info = check_model(st, name)
         header_length = request.headers.get(HEADER_LENGTH)
         ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
         if header_length is None and ctype == "application/octet-stream":
@@ -154,15 +155,57 @@ def build_router(get_state) -> APIRouter:
                 "that comes before the binary tensors",
                 HEADER_NAME,
             )
-        request_id, wanted, jobs = await st.decode(request, decode_v2_body, header_length, arrival)
-        rows = [row for row, _ in await st.run(request, jobs, "inputs")]
+        with st.hold() as snap:
+            pick(st, name, version)  # a 404 before the body is read
+            request_id, wanted, jobs = await st.decode(
+                request, snap, decode_v2_body, header_length, arrival, name, version
+            )
+            rows = [row for row, _ in await st.run(request, snap, jobs, "inputs")]
+            info = snap.get(jobs[0].model, jobs[0].version).info
         outputs = {k: np.stack([r[k] for r in rows]) for k in OUTPUTS}
         return _encode(info, request_id, outputs, wanted)
+
+    @router.get("/models/{name}", response_model=V2ModelMetadata)
+    async def metadata(name: str, request: Request) -> V2ModelMetadata:
+        return metadata_of(request, name, "")
+
+    @router.get("/models/{name}/versions/{version}", response_model=V2ModelMetadata)
+    async def version_metadata(name: str, version: str, request: Request) -> V2ModelMetadata:
+        return metadata_of(request, name, version)
+
+    @router.get("/models/{name}/ready", response_model=Health)
+    async def model_ready(name: str, request: Request):
+        return ready_of(request, name, "")
+
+    @router.get("/models/{name}/versions/{version}/ready", response_model=Health)
+    async def version_ready(name: str, version: str, request: Request):
+        return ready_of(request, name, version)
+
+    @router.post("/models/{name}/infer", response_model=V2InferResponse, openapi_extra=INFER_OPENAPI)
+    async def infer(name: str, request: Request):
+        return await infer_on(request, name, "")
+
+    @router.post(
+        "/models/{name}/versions/{version}/infer", response_model=V2InferResponse, openapi_extra=INFER_OPENAPI
+    )
+    async def version_infer(name: str, version: str, request: Request):
+        return await infer_on(request, name, version)
+
+    @router.get("/models/{name}/shadow", response_model=ShadowSummary)
+    async def shadow(name: str, request: Request) -> ShadowSummary:
+        """The shadow version against the primary on the live traffic since the pair was set."""
+        st = get_state(request)
+        snap, _ = pick(st, name, "")
+        if snap.shadow is None or snap.shadow.info.name != name:
+            raise ServiceError(
+                404, "not_found", f"{name} has no shadow version (shadow_version names one)", "shadow_version"
+            )
+        return st.shadow.summary(name)
 
     return router
 
 
-def model_metadata(info) -> V2ModelMetadata:
+def model_metadata(info, versions: list[str]) -> V2ModelMetadata:
     """The planner graph's inputs and outputs as v2 tensor metadata (HTTP and gRPC alike)."""
 
     def meta(specs) -> list[V2TensorMeta]:
@@ -174,16 +217,20 @@ def model_metadata(info) -> V2ModelMetadata:
     m = info.manifest.planner
     return V2ModelMetadata(
         name=info.name,
-        versions=[info.version],
+        versions=versions,
         platform="onnxruntime_onnx",
         inputs=meta(m.inputs),
         outputs=meta(m.outputs),
     )
 
 
-def decode_v2_body(body: bytes, header_length: str | None, arrival: float, *, info, settings):
-    """A v2 infer body (JSON, or JSON header + binary tensors) -> (request id, {output: binary?},
-    one PlanJob per batch row). Runs in a decode worker for large bodies."""
+def decode_v2_body(
+    body: bytes, header_length: str | None, arrival: float, name: str, version: str, *, lineup, settings
+):
+    """A v2 infer body (JSON, or JSON header + binary tensors) for model `name` (version: "" for
+    the newest serving) -> (request id, {output: binary?}, one PlanJob per batch row). Runs in a
+    decode worker for large bodies."""
+    info = lineup.pick(name, version, "version")
     if header_length is None:
         header_len = len(body)
     # isdecimal, not isdigit: '²' is a digit that int() refuses.
@@ -319,6 +366,8 @@ def plan_jobs(
                 rule_filter=False,
                 arrival=arrival,
                 deadline=deadline,
+                model=info.name,
+                version=info.version,
             )
         )
     return jobs

@@ -159,6 +159,19 @@ def tiny_checkpoint(tiny_run):
 
 
 @pytest.fixture(scope="session")
+def tiny_checkpoint_b(tiny_data, tiny_run, tmp_path_factory):
+    """The tiny model trained a second time (another seed, a few steps): a candidate version
+    that plans differently from tiny_checkpoint."""
+    from vadv2.models.train import main as train
+
+    out = tmp_path_factory.mktemp("run_b")
+    argv = ["--data", str(tiny_data), "--out", str(out), "--tiny", "--seed", "1", "--epochs", "1"]
+    argv += ["--vocabulary", str(tiny_run / "vocabulary.npy"), "--batch-size", "16", "--lr", "2e-3"]
+    assert train([*argv, "--max-steps", "6", "--val-samples", "16"]) == 0
+    return out / "best.pt"
+
+
+@pytest.fixture(scope="session")
 def tiny_model_dir(tiny_checkpoint, tiny_data, tmp_path_factory):
     """The tiny checkpoint exported by vadv2-export (with the int8 planner written even below its parity gate, and offline-optimised graphs)."""
     from vadv2.exporter.export import main as export_main
@@ -202,12 +215,10 @@ class LiveServer:
         self.port, self.grpc_port = free_port(), free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.grpc_url = f"127.0.0.1:{self.grpc_port}"
-        args = [
-            sys.executable,
-            "-m",
-            "vadv2.service.cli",
-            "--model-dir",
-            str(model_dir),
+        args = [sys.executable, "-m", "vadv2.service.cli"]
+        if model_dir is not None:  # else settings name a model_repository
+            args += ["--model-dir", str(model_dir)]
+        args += [
             "--port",
             str(self.port),
             "--threads",

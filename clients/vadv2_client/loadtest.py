@@ -102,20 +102,24 @@ def scrape(url: str, series: tuple[str, ...] = SERVER_SERIES) -> dict[str, float
 def server_breakdown(before: dict, after: dict) -> dict[str, float]:
     """Mean ms per observation of each server series over the run: queue_wait_mean_ms (per
     request), inference_<stage>_mean_ms (per batch)."""
-    out = {}
+    totals: dict[str, list[float]] = {}  # name -> [seconds, observations], over model versions
     for key in after:
         if key.endswith("_sum"):
             base = key[: -len("_sum")]
-            n = after.get(base + "_count", 0) - before.get(base + "_count", 0)
-            if n > 0:
-                name = (
-                    re.sub(r'\{stage="(\w+)"\}', r"_\1", base)
-                    .replace("vadv2_", "")
-                    .replace("_duration", "")
-                    .replace("_seconds", "")
+            name = (
+                re.sub(
+                    r'\{stage="(\w+)"\}',
+                    r"_\1",
+                    re.sub(r'model_version="[^"]*",?', "", base).replace("{}", ""),
                 )
-                out[name + "_mean_ms"] = (after[key] - before.get(key, 0)) / n * 1000
-    return out
+                .replace("vadv2_", "")
+                .replace("_duration", "")
+                .replace("_seconds", "")
+            )
+            total = totals.setdefault(name, [0.0, 0.0])
+            total[0] += after[key] - before.get(key, 0)
+            total[1] += after.get(base + "_count", 0) - before.get(base + "_count", 0)
+    return {name + "_mean_ms": s / n * 1000 for name, (s, n) in totals.items() if n > 0}
 
 
 def outcome(status: int) -> str:

@@ -82,7 +82,10 @@ def test_grpc_plans_as_http_v2_does(live_server, client, info):
     typed = np.frombuffer(resp.raw_output_contents[index], "<f4").reshape(3, 64)
     np.testing.assert_allclose(typed, probs, atol=1e-6)
     text = httpx.get(live_server.url + "/metrics").text
-    assert f'vadv2_request_duration_seconds_count{{route="{ROUTE}",status_class="2xx"}}' in text
+    assert (
+        f'vadv2_request_duration_seconds_count{{model_version="{info["version"]}",route="{ROUTE}",status_class="2xx"}}'
+        in text
+    )
 
 
 def triton_http_probabilities(live_server, arrays: dict) -> np.ndarray:

@@ -152,11 +152,14 @@ def test_bad_input_catalogue_answers_4xx_in_the_envelope(server, info):
     failures = []
     for name, path, body, headers, field in catalogue(info):
         r = httpx.post(server.url + path, content=body, headers=headers, timeout=30)
-        err = (
-            r.json().get("error")
-            if r.headers.get("content-type", "").startswith("application/json")
-            else None
-        )
+        err = r.json() if r.headers.get("content-type", "").startswith("application/json") else None
+        # /plan's envelope nests its fields under "error"; /v2's carries the message there (the
+        # protocol's form) and the rest beside it.
+        if err is not None and path.startswith("/v2"):
+            message = err.pop("error", None)
+            err = {**err, "message": message} if isinstance(message, str) else None
+        elif err is not None:
+            err = err.get("error")
         ok = (
             400 <= r.status_code < 500
             and err is not None
@@ -166,7 +169,7 @@ def test_bad_input_catalogue_answers_4xx_in_the_envelope(server, info):
         )
         if not ok or (field is not None and field not in (err["field"] or "")):
             failures.append((name, path, r.status_code, r.text[:300]))
-    assert not failures, failures
+    assert not failures, "\n".join(map(str, failures))
     r = httpx.get(server.url + "/plan", timeout=5)  # 405, enveloped, with Allow
     assert (
         r.status_code == 405

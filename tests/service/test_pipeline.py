@@ -18,6 +18,7 @@ from vadv2.contract.config import tiny_config
 from vadv2.contract.features import FeatureSpec, InputError
 from vadv2.contract.manifest import Manifest
 from vadv2.service.decoding import SAFETENSORS, decode_plan_body
+from vadv2.service.lineup import Lineup
 from vadv2.service.engine import ModelInfo
 from vadv2.service.pipeline import PlanJob, decode
 from vadv2.service.protocol import ImagePlanRequest, PlanRequest, ScenePlanRequest
@@ -137,7 +138,7 @@ def test_decode_safetensors_body(info, settings):
     arrays["agent_mask"] = np.array([True, False, True, True])
     arrays["candidates"] = np.ones((1, T, 2), np.float32)
     body = write_safetensors(arrays, {"navi": "go_straight", "ego_state": "[1, 2, 3, 4, 5]", "top_k": "2"})
-    job = decode_plan_body(body, SAFETENSORS, 3.0, info=info, settings=settings)
+    job = decode_plan_body(body, SAFETENSORS, 3.0, lineup=Lineup.of(info), settings=settings)
     for g, _ in GROUPS:
         np.testing.assert_array_equal(job.scene[g][0], arrays[f"{g}_tokens"])
     np.testing.assert_array_equal(job.scene["agent"][1], arrays["agent_mask"])
@@ -152,12 +153,16 @@ def test_decode_json_body_with_a_byte_order_mark_and_no_infinite_deadline(info, 
     # 1e400 ms (infinite: it would hold a queue slot forever) is refused naming the field.
     body = {"scene": grouped(), "navi": 0, "ego_state": EGO}
     job = decode_plan_body(
-        b"\xef\xbb\xbf" + json.dumps(body).encode(), "application/json", 3.0, info=info, settings=settings
+        b"\xef\xbb\xbf" + json.dumps(body).encode(),
+        "application/json",
+        3.0,
+        lineup=Lineup.of(info),
+        settings=settings,
     )
     np.testing.assert_allclose(job.scene["map"][0], tokens(4, 0))
     with pytest.raises(InputError) as e:
         decode_plan_body(json.dumps(body).replace('"navi"', '"deadline_ms": 1e400, "navi"', 1).encode(),
-                         "application/json", 3.0, info=info, settings=settings)  # fmt: skip
+                         "application/json", 3.0, lineup=Lineup.of(info), settings=settings)  # fmt: skip
     assert e.value.field == "deadline_ms", e.value
 
 

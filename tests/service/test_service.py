@@ -229,10 +229,15 @@ def test_concurrent_requests_are_batched_and_metrics_move(live_server, info):
         t["index"] for t in responses[7].json()["trajectories"]
     ]
     text = httpx.get(live_server.url + "/metrics").text
-    assert 'vadv2_request_duration_seconds_count{route="/plan",status_class="2xx"}' in text
+    version = info["version"]
+    # Prometheus writes label names in order.
+    assert (
+        f'vadv2_request_duration_seconds_count{{model_version="{version}",route="/plan",status_class="2xx"}}'
+        in text
+    )
     assert (
         "vadv2_batch_size_bucket" in text
-        and 'vadv2_inference_duration_seconds_count{stage="planner"}' in text
+        and f'vadv2_inference_duration_seconds_count{{model_version="{version}",stage="planner"}}' in text
     )
     assert (
         "vadv2_decisions_total{decision=" in text

@@ -76,7 +76,7 @@ def test_open_inference_protocol_v2_json_and_binary(live_server, info):
     np.testing.assert_allclose(probs_bin, probs_json, rtol=1e-5)
     bad = {"inputs": [{"name": "navi", "shape": [1, 6], "datatype": "FP32", "data": [1, 0, 0, 0, 0, 0]}]}
     r = httpx.post(base + "/models/vadv2/infer", json=bad)
-    assert r.status_code == 422 and "missing" in r.json()["error"]["message"]
+    assert r.status_code == 422 and "missing" in r.json()["error"]
 
 
 def test_tritonclient_works_unchanged(live_server, info):
@@ -131,7 +131,7 @@ def test_openapi_declares_the_requested_outputs_and_the_server_refuses_others(li
         ),
     ):
         r = httpx.post(url, json=v2_json(info, outputs=outputs))
-        assert r.status_code == 422 and r.json()["error"]["field"] == field, r.text
+        assert r.status_code == 422 and r.json()["field"] == field, r.text
     # Other parameters are the protocol's extensions, accepted as Triton accepts them.
     ok = v2_json(
         info, outputs=[{"name": "logits", "parameters": {"binary_data": False, "classification": 0}}]
@@ -156,4 +156,4 @@ def test_openapi_declares_the_binary_extension_and_the_server_follows_it(live_se
         content=b"".join(v.tobytes() for v in arrays.values()),
         headers={"content-type": "application/octet-stream"},
     )
-    assert r.status_code == 400 and r.json()["error"]["field"] == "Inference-Header-Content-Length", r.text
+    assert r.status_code == 400 and r.json()["field"] == "Inference-Header-Content-Length", r.text
