@@ -18,8 +18,8 @@ from vadv2.contract.config import tiny_config
 from vadv2.contract.features import FeatureSpec, InputError
 from vadv2.contract.manifest import Manifest
 from vadv2.service.decoding import SAFETENSORS, decode_plan_body
-from vadv2.service.lineup import Lineup
 from vadv2.service.engine import ModelInfo
+from vadv2.service.lineup import Lineup
 from vadv2.service.pipeline import PlanJob, decode
 from vadv2.service.protocol import ImagePlanRequest, PlanRequest, ScenePlanRequest
 from vadv2.service.response import encode
