@@ -137,11 +137,13 @@ def build_plan_body(
     rule_filter: bool = False,
     previous_plan: np.ndarray | None = None,
     consistency_weight: float | None = None,
+    model_version: str | None = None,
     binary: bool = True,
 ) -> _Call:
     """The /plan body for an encoded scene (group -> tokens (M, D) or (tokens, mask)) or images.
     previous_plan: (M, 3) rows of (t s from now, x, y) in the current ego frame, the plan being
-    driven; with consistency_weight (per metre) the server prefers trajectories close to it."""
+    driven; with consistency_weight (per metre) the server prefers trajectories close to it.
+    model_version: a served version (GET /model lists them); None: the newest serving one."""
     options = {
         "top_k": top_k,
         "return_distribution": return_distribution,
@@ -150,6 +152,7 @@ def build_plan_body(
         "request_id": request_id,
         "rule_filter": rule_filter or None,
         "consistency_weight": consistency_weight,
+        "model_version": model_version,
     }
     options = {k: v for k, v in options.items() if v is not None}
     arrays: dict[str, np.ndarray] = {}
@@ -192,6 +195,10 @@ def build_plan_body(
     if image_payload is not None:
         body["images"] = to_base64(image_payload) if isinstance(image_payload, np.ndarray) else image_payload
     return _Call(json.dumps(body).encode(), {"content-type": "application/json"})
+
+
+def _model_params(vocabulary: bool, version: str | None) -> dict[str, str]:
+    return {"vocabulary": str(vocabulary).lower(), **({"version": version} if version else {})}
 
 
 @dataclass
@@ -309,8 +316,13 @@ class PlannerClient(PlanCalls, _Base):
         except httpx.TransportError:
             return False
 
-    def model_info(self, vocabulary: bool = False) -> dict:
-        return self._send("GET", "/model", params={"vocabulary": str(vocabulary).lower()}).json()
+    def model_info(self, vocabulary: bool = False, version: str | None = None) -> dict:
+        """GET /model: the served versions, and one version's inputs (default: /plan's)."""
+        return self._send("GET", "/model", params=_model_params(vocabulary, version)).json()
+
+    def shadow_summary(self, model: str = "vadv2") -> dict:
+        """The shadow version against the primary on the traffic since the pair was set."""
+        return self._send("GET", f"/v2/models/{model}/shadow").json()
 
 
 class AsyncPlannerClient(_Base):
@@ -377,5 +389,8 @@ class AsyncPlannerClient(_Base):
         except httpx.TransportError:
             return False
 
-    async def model_info(self, vocabulary: bool = False) -> dict:
-        return (await self._send("GET", "/model", params={"vocabulary": str(vocabulary).lower()})).json()
+    async def model_info(self, vocabulary: bool = False, version: str | None = None) -> dict:
+        return (await self._send("GET", "/model", params=_model_params(vocabulary, version))).json()
+
+    async def shadow_summary(self, model: str = "vadv2") -> dict:
+        return (await self._send("GET", f"/v2/models/{model}/shadow")).json()

@@ -48,7 +48,10 @@ def raise_for(response: httpx.Response) -> None:
     if response.status_code < 400:
         return
     try:
-        err = response.json()["error"]
+        body = response.json()
+        err = body["error"]
+        if isinstance(err, str):  # the /v2 routes' form: the message there, the rest beside it
+            err = {**body, "message": err}
     except (ValueError, KeyError, TypeError):
         err = {"message": response.text[:500], "type": None}
     kw = dict(

@@ -251,3 +251,11 @@ def test_client_installs_without_torch_or_onnxruntime():
         [sys.executable, "-c", probe], capture_output=True, text=True, timeout=60, check=True
     )
     assert out.stdout.strip() == "[]", out.stdout + out.stderr
+
+
+def test_sdk_reads_the_v2_error_form(live_server):
+    from vadv2_client.errors import ValidationError as PlannerValidationError
+
+    with PlannerClient(live_server.url) as client, pytest.raises(PlannerValidationError) as err:
+        client.shadow_summary()  # the shared server has no shadow version: a 404 from /v2
+    assert err.value.status == 404 and err.value.field == "shadow_version" and "no shadow" in str(err.value)

@@ -11,6 +11,7 @@ import pytest
 import tritonclient.http as triton_http
 from starlette.requests import Request
 from tritonclient.utils import InferenceServerException
+from vadv2_client import GrpcPlannerClient, PlannerClient
 
 from tests.conftest import LiveServer
 from tests.service.test_service import scene_request
@@ -120,6 +121,17 @@ def test_repository_routes_by_version_with_a_shadow(tmp_path, exports):
         assert not np.allclose(
             by_version["1"].as_numpy("probabilities"), by_version["3"].as_numpy("probabilities")
         )
+        # The SDKs name a version with model_version, over HTTP (binary body) and gRPC alike.
+        scene = {
+            g["name"]: np.ones((g["default_size"], g["d_model"]), np.float32) for g in info["scene_groups"]
+        }
+        ego = [22.0, 0.0, 0.0, 0.0, 0.0]
+        with PlannerClient(server.url) as sdk:
+            assert sdk.plan(scene, ego, model_version="1").model["version"] == "1"
+            assert sdk.plan(scene, ego).model["version"] == "2"
+            assert sdk.model_info(version="3")["version"] == "3"
+        with GrpcPlannerClient(server.grpc_url) as sdk:
+            assert sdk.plan(scene, ego, model_version="3").model["version"] == "3"
         for seed in range(12):
             assert plan(server, info, seed=seed).status_code == 200
         summary = wait_for_shadow(server, 12)
