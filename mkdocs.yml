@@ -28,6 +28,7 @@ nav:
   - The model and its training: model.md
   - Closed-loop evaluation: closed-loop.md
   - HTTP API: api.md
+  - Model versions: versions.md
   - Reliability: reliability.md
   - Performance: performance.md
   - Deployment: deployment.md

@@ -128,15 +128,27 @@ def test_compose_prometheus_and_grafana_point_at_the_service():
 
 def test_dashboard_queries_use_metrics_the_service_exports():
     dashboard = json.loads((DOCKER / "grafana" / "dashboards" / "vadv2.json").read_text())
-    exported = {m.name for m in Metrics().registry.collect()}
-    used = set()
-    for panel in dashboard["panels"]:
-        for target in panel["targets"]:
-            used |= set(re.findall(r"vadv2_[a-z_]+", target["expr"]))
+    metrics = Metrics()
+    exported = {m.name for m in metrics.registry.collect()}
+    variables = {v["name"]: v for v in dashboard["templating"]["list"]}
+    variable = variables["version"]
+    assert variable["query"] == "label_values(vadv2_model_loaded, version)"
+    assert variable["multi"] and variable["includeAll"] and variable["allValue"] == ".*"
+    # Every metric that carries the answering version is filtered by the dashboard's version picker.
+    versioned = {m._name for m in vars(metrics).values() if "model_version" in getattr(m, "_labelnames", ())}
+    exprs = [t["expr"] for p in dashboard["panels"] for t in p.get("targets", [])]  # rows have none
+    used = {name for v in variables.values() for name in re.findall(r"vadv2_[a-z0-9_]+", v["query"])}
+    for expr in exprs:
+        named = set(re.findall(r"vadv2_[a-z0-9_]+", expr))
+        used |= named
+        for name in named:
+            if re.sub(r"_(bucket|sum|count|total)$", "", name) in versioned:
+                assert re.search(rf'{name}\{{[^}}]*model_version=~"\$version"', expr), expr
     base = {re.sub(r"_(bucket|sum|count|total)$", "", u) for u in used}
     assert base <= exported, base - exported
+    assert "vadv2_shadow_top1_agree" in base and "vadv2_model_loaded" in base
     titles = " ".join(p["title"] for p in dashboard["panels"]).lower()
-    for needed in ("request rate", "p99", "queue wait", "batch size", "rejections", "fallback"):
+    for needed in ("request rate", "p99", "queue wait", "batch size", "rejections", "fallback", "shadow"):
         assert needed in titles
 
 

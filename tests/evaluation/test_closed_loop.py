@@ -3,6 +3,7 @@ import json
 import numpy as np
 import pytest
 
+from tests.conftest import LiveServer
 from vadv2.contract.config import VADv2Config
 from vadv2.contract.manifest import Manifest
 from vadv2.evaluation.closed_loop import control, scoring
@@ -178,6 +179,27 @@ def test_closed_loop_through_the_real_service(live_server, tmp_path):
     episodes = json.loads(out.with_suffix(".episodes.json").read_text())
     episode = next(e for e in episodes if e["policy"] == "vadv2-filter")
     assert episode["planning_steps"] == len(episode["latency_ms"]) > 0
+    assert "shadow" not in json.loads(out.read_text())  # the shared server has no shadow version
+
+
+def test_closed_loop_reports_the_servers_shadow_figures(tiny_checkpoint, tmp_path):
+    from vadv2.exporter.export import main as export_main
+
+    root = tmp_path / "repository"
+    for version in ("1", "2"):  # the same checkpoint twice: the shadow must agree on every plan
+        argv = [str(tiny_checkpoint), "--out", str(root), "--version", version, "--no-int8"]
+        assert export_main([*argv, "--parity-samples", "8"]) == 0
+    server = LiveServer(None, model_repository=root, shadow_version="2", version_policy="specific:1")
+    out = tmp_path / "cl.json"
+    try:
+        argv = ["closed-loop", "--url", server.url, "--policies", "vadv2", "--episodes", "1"]
+        assert evaluate([*argv, "--duration", "3", "--workers", "1", "--out", str(out)]) == 0
+    finally:
+        server.stop()
+    shadow = json.loads(out.read_text())["shadow"]
+    assert (shadow["primary_version"], shadow["shadow_version"]) == ("1", "2")
+    assert shadow["compared"] > 0 and shadow["top1_agreement"] == 1.0
+    assert "Shadow version 2 against primary 1" in out.with_suffix(".md").read_text()
 
 
 def test_bad_arguments_fail_with_one_line(tiny_model_dir, capsys):

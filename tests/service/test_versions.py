@@ -266,3 +266,20 @@ def test_control_without_a_token_answers_loopback_only(tmp_path):
     with pytest.raises(ServiceError) as refused:
         authorize(request_from("10.1.2.3"), settings)
     assert refused.value.status == 403
+
+
+def test_poll_mode_serves_what_the_repository_holds(tmp_path, exports):
+    import time
+
+    root = repository(tmp_path, exports, ["1"])
+    server = LiveServer(None, model_repository=root, model_control_mode="poll", repository_poll_s=0.2)
+    try:
+        info = httpx.get(server.url + "/model").json()
+        shutil.copytree(exports["3"], root / "vadv2" / "3")
+        end = time.monotonic() + 60
+        while plan(server, info).json()["model"]["version"] != "3" and time.monotonic() < end:
+            time.sleep(0.2)
+        assert [v["version"] for v in httpx.get(server.url + "/model").json()["versions"]] == ["3"]
+    finally:
+        log = server.stop()
+    assert "loaded vadv2 version 3" in log and "unloaded vadv2 version 1" in log

@@ -172,6 +172,8 @@ def run(args) -> int:
     if "vadv2" in named:
         report["switching_signal"] = signal_quality(by_run[("vadv2", threshold)], threshold)
     report["targets"] = targets(report["policies"])
+    if args.url and (shadow := _shadow_summary(args.url)) is not None:
+        report["shadow"] = shadow
     if args.gif:
         recorder: list = []
         scene, seed = seeds[args.gif_episode]
@@ -215,6 +217,20 @@ def _model_config(args) -> VADv2Config:
         return Manifest.load(Path(args.model_dir or default_model_dir()), verify=False).config
     except ManifestError as exc:
         raise ValueError(str(exc)) from None
+
+
+def _shadow_summary(url: str) -> dict | None:
+    """The server's shadow version against its primary (GET /v2/models/{name}/shadow), or None
+    where it has no shadow version."""
+    from vadv2_client import PlannerClient
+
+    try:
+        with PlannerClient(url) as client:
+            return client.shadow_summary(model=client.model_info()["name"])
+    except Exception as exc:  # the network boundary: the episodes' report is still worth writing
+        if not (isinstance(exc, PlannerError) and exc.status == 404):  # 404: no shadow version
+            log.warning("%s: no shadow figures: %s", url, exc)
+        return None
 
 
 def _progress(i: int, n: int, e: dict, start: float) -> None:

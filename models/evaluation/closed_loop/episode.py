@@ -96,14 +96,19 @@ class LoopSettings:
     consistency: float = 0.0  # the learned planner's consistency_weight (per metre); 0: off
 
 
-_PLANNERS: dict[str, object] = {}
+_PLANNERS: dict[tuple, object] = {}
 
 
 def get_planner(policy: str, settings: LoopSettings):
-    """Planners are created once per process and reused across episodes."""
-    key = "baseline" if policy == "deterministic" else "vadv2"
+    """Planners are created once per process and reused across episodes, one per source: runs in
+    one process (--workers 1) may plan against different servers or models."""
+    source = settings.source
+    if policy == "deterministic":
+        key = ("baseline", settings.baseline, settings.threads)
+    else:
+        key = ("vadv2", source and source.url, source and source.model_dir, settings.threads)
     if key not in _PLANNERS:
-        if key == "baseline":
+        if key[0] == "baseline":
             if not settings.baseline:
                 raise ValueError("the deterministic policy needs --baseline CHECKPOINT")
             _PLANNERS[key] = CheckpointPlanner(Path(settings.baseline), settings.threads)

@@ -67,6 +67,16 @@ ROWS = (
     ("latency_ms_p50", "planner latency p50 (ms)", "{:.0f}"),
 )
 
+SHADOW_COLUMNS = (
+    ("top1_agreement", "top-1 agreement", "{:.1%}"),
+    ("top5_overlap", "top-5 overlap", "{:.3f}"),
+    ("mean_abs_top1_p_delta", "mean abs delta top-1 p", "{:.4f}"),
+    ("decision_flip_rate", "decision flips", "{:.1%}"),
+    ("mean_top1_distance_m", "mean top-1 distance (m)", "{:.3f}"),
+    ("latency_p50_ms", "shadow latency p50 (ms)", "{:.1f}"),
+    ("latency_p99_ms", "shadow latency p99 (ms)", "{:.1f}"),
+)
+
 
 def markdown(report: dict) -> str:
     def fmt(m, k, f):
@@ -131,6 +141,20 @@ def markdown(report: dict) -> str:
         lines += [
             "",
             f"Fewest collisions at <= {MAX_FALLBACK:.0%} fallback: threshold {'none' if rec is None else rec}",
+        ]
+    shadow = report.get("shadow")
+    if shadow:
+        dropped = ", ".join(f"{reason} {n}" for reason, n in sorted(shadow["dropped"].items())) or "none"
+        cells = ["-" if shadow[k] is None else f.format(shadow[k]) for k, _, f in SHADOW_COLUMNS]
+        lines += [
+            "",
+            f"Shadow version {shadow['shadow_version']} against primary {shadow['primary_version']} "
+            f"(model {shadow['model_name']}, on all the server's traffic since the pair was set): "
+            f"{shadow['compared']} requests compared, {shadow['failed']} failed, dropped: {dropped}",
+            "",
+            "| " + " | ".join(label for _, label, _ in SHADOW_COLUMNS) + " |",
+            "|" + " --- |" * len(SHADOW_COLUMNS),
+            "| " + " | ".join(cells) + " |",
         ]
     return "\n".join(lines) + "\n"
 
