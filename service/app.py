@@ -137,7 +137,7 @@ def _document_bodies(app: FastAPI, state: State) -> None:
         snap = state.catalog.current
         if snap is None or not snap.lineup.infos:
             return schema
-        info, settings = snap.lineup.pick(None, None), state.settings
+        info, settings = snap.lineup.pick(None, None)[2], state.settings
         served_schema(
             components,
             groups=info.groups,

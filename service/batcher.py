@@ -161,6 +161,14 @@ class Batcher:
     def start(self) -> None:
         self._thread.start()
 
+    def seed(self, other: Batcher) -> None:
+        """Starts from `other`'s row times (the version this one replaces, on this machine).
+        Alone, its first rows would be the whole window: they run beside the old version's last
+        ones, two graphs on the cores at once, and at p90 of a few such rows admission refused
+        requests it could have served."""
+        self._rows.extend(other._rows)
+        self.row_seconds = other.row_seconds
+
     def running(self) -> bool:
         return self._thread.is_alive() and not self._stop.is_set()
 

@@ -7,8 +7,9 @@ Decoding a large body (JSON parse, base64, PNG, pydantic validation, array check
 holds the GIL: json.loads alone takes ~300 ms on a 16 MB nested-list body and does not let another
 thread run meanwhile, so a thread pool would still stall /healthz. Bodies over
 inline_decode_bytes therefore go to a small pool of worker processes (`Decoder`); each worker
-holds the served versions' Lineup and the settings, handed over once by the pool initializer (a
-change of versions starts a new pool beside the old one). Small
+holds one ModelInfo per input signature of the served versions and the settings, handed over once
+by the pool initializer, and each task carries the served versions' routes (a version with a new
+signature starts a new pool beside the old one). Small
 bodies decode in the server process, where a decode costs less than the hand-over would.
 
 The decoders are plain functions of (body, ..., lineup, settings) that raise InputError (picklable,
@@ -45,7 +46,7 @@ log = logging.getLogger("vadv2.service")
 SAFETENSORS = "application/x-safetensors"
 T = TypeVar("T")
 _PLAN_BODY = TypeAdapter(PlanBody)
-_worker: tuple[Lineup, Settings] | None = None  # set in each worker process by _init_worker
+_worker: tuple[dict[str, ModelInfo], Settings] | None = None  # set in each worker process by _init_worker
 
 
 class BodyBudget:
@@ -259,20 +260,20 @@ def _decode_for(req, tensors, lineup: Lineup, settings, arrival, name, version) 
             "model_version",
             f"the body names version {req.model_version!r} and the call {version!r}; name one",
         )
-    info = lineup.pick(name, version or req.model_version)
+    model, served, info = lineup.pick(name, version or req.model_version)
     job = decode(req, tensors, info, settings, arrival)
-    job.model, job.version = info.name, info.version
+    job.model, job.version = model, served
     return job
 
 
-def _init_worker(lineup: Lineup, settings: Settings) -> None:
+def _init_worker(specs: dict[str, ModelInfo], settings: Settings) -> None:
     global _worker
-    _worker = (lineup, settings)
+    _worker = (specs, settings)
 
 
-def _in_worker(fn: Callable, args: tuple):
-    lineup, settings = _worker
-    return fn(*args, lineup=lineup, settings=settings)
+def _in_worker(fn: Callable, routes: tuple, args: tuple):
+    specs, settings = _worker
+    return fn(*args, lineup=Lineup.from_routes(routes, specs), settings=settings)
 
 
 class Decoder:
@@ -280,8 +281,9 @@ class Decoder:
     most max_decode_queue large bodies wait or decode at once (each holds up to max_body_bytes);
     beyond that the request is refused with 429."""
 
-    def __init__(self, lineup: Lineup, settings: Settings):
-        self.lineup, self.settings = lineup, settings
+    def __init__(self, specs: dict[str, ModelInfo], settings: Settings):
+        """`specs`: one ModelInfo per input signature the workers decode for."""
+        self.specs, self.settings = specs, settings
         self.pending = 0
         self.pool = self._start()
 
@@ -291,7 +293,7 @@ class Decoder:
             self.settings.decode_workers,
             mp_context=multiprocessing.get_context("spawn"),
             initializer=_init_worker,
-            initargs=(self.lineup, self.settings),
+            initargs=(self.specs, self.settings),
         )
 
     def warm_up(self) -> None:
@@ -304,7 +306,9 @@ class Decoder:
         """Whether `body` is small enough to decode in the server process."""
         return len(body) <= self.settings.inline_decode_bytes
 
-    async def in_worker(self, fn: Callable[..., T], body: bytes, *args) -> T:
+    async def in_worker(self, fn: Callable[..., T], lineup: Lineup, body: bytes, *args) -> T:
+        """fn(body, *args, lineup=, settings=) in a worker; `lineup`'s signatures must be among
+        this pool's specs."""
         if self.pending >= self.settings.max_decode_queue:
             raise ServiceError(
                 429, "overloaded", f"{self.pending} large bodies are already decoding", retry_after=1
@@ -317,7 +321,9 @@ class Decoder:
             for _ in range(2):
                 pool = self.pool
                 try:
-                    return await asyncio.wrap_future(pool.submit(_in_worker, fn, (body, *args)))
+                    return await asyncio.wrap_future(
+                        pool.submit(_in_worker, fn, lineup.routes(), (body, *args))
+                    )
                 except BrokenProcessPool:
                     if pool is self.pool:  # not restarted yet by another request
                         log.error("a decode worker died; restarting the decode pool")
@@ -330,4 +336,5 @@ class Decoder:
             self.pending -= 1
 
     def close(self) -> None:
+        """Idempotent: snapshots that shared this pool may each close it."""
         self.pool.shutdown(wait=True, cancel_futures=True)

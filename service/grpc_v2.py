@@ -71,7 +71,7 @@ def decode_grpc_infer(body: bytes, arrival: float, deadline: float, *, lineup, s
     name, plan = resolve(lineup, req.model_name)
     if plan:
         return None, None, [_plan_job(req, name, arrival, deadline, lineup, settings)]
-    info = lineup.pick(name, req.model_version)
+    name, version, info = lineup.pick(name, req.model_version)
     if len(req.id) > REQUEST_ID_MAX:
         raise InputError("id", f"at most {REQUEST_ID_MAX} characters")
     wanted = [o.name for o in req.outputs] or list(OUTPUTS)
@@ -80,7 +80,11 @@ def decode_grpc_infer(body: bytes, arrival: float, deadline: float, *, lineup, s
         raise InputError("outputs", f"each of {list(OUTPUTS)} at most once; got {wanted}")
     tensors = _inputs(req, settings.max_body_bytes)
     request_id = req.id or None
-    return request_id, wanted, plan_jobs(info, settings, tensors, request_id, arrival, deadline)
+    return (
+        request_id,
+        wanted,
+        plan_jobs(info, (name, version), settings, tensors, request_id, arrival, deadline),
+    )
 
 
 def resolve(lineup, name: str) -> tuple[str, bool]:
@@ -195,7 +199,8 @@ class InferenceService:
             raise ServiceError(503, "not_ready", "model is loading", retry_after=1)
         try:
             model, plan = resolve(snap.lineup, name)
-            return snap, snap.lineup.pick(model, version), plan
+            model, version, _ = snap.lineup.pick(model, version)
+            return snap, snap.get(model, version).info, plan
         except InputError as exc:
             raise ServiceError.from_input(exc) from None
 

@@ -10,24 +10,26 @@ from vadv2.contract.features import InputError
 from .engine import ModelInfo
 
 
+def signature(info: ModelInfo) -> str:
+    """What decoding a request for `info` depends on: versions with one signature take the same
+    requests, so one decode pool serves them all (a swap between such versions starts none)."""
+    return repr((info.groups, info.d_model, info.vocabulary.shape[1:], info.dt, info.spec))
+
+
 def same_inputs(a: ModelInfo, b: ModelInfo) -> bool:
     """Whether a request decoded for `a` can run on `b` unchanged (what the shadow needs)."""
-    return (
-        a.groups == b.groups
-        and a.d_model == b.d_model
-        and a.vocabulary.shape[1:] == b.vocabulary.shape[1:]
-        and a.dt == b.dt
-        and a.spec == b.spec
-    )
+    return signature(a) == signature(b)
 
 
 @dataclass
 class Lineup:
-    """What the decoders need of the served versions (picklable: the decode workers get a copy):
-    each model's versions' ModelInfo, the version that answers requests naming none, and the model
-    /plan serves."""
+    """What the decoders need of the served versions: for each model's versions (oldest first)
+    a ModelInfo with its inputs, the version that answers requests naming none, and the model
+    /plan serves. The info of a version is one with its signature, not necessarily its own (the
+    decode workers hold one info per signature): a request's version is the key it was picked
+    under."""
 
-    infos: dict[str, dict[str, ModelInfo]]  # name -> version -> info, oldest version first
+    infos: dict[str, dict[str, ModelInfo]]  # name -> version -> info
     defaults: dict[str, str]  # name -> the version answering requests without model_version
     plan_model: str
 
@@ -36,8 +38,26 @@ class Lineup:
         """One version alone."""
         return cls({info.name: {info.version: info}}, {info.name: info.version}, info.name)
 
-    def pick(self, name: str | None, version: str | None, field: str = "model_version") -> ModelInfo:
-        """The served version a request names (None: the model's default), or a 404 InputError."""
+    def routes(self) -> tuple:
+        """This lineup without its infos, each named by its signature (small: sent with every
+        decode task)."""
+        return (
+            {n: {v: signature(i) for v, i in vs.items()} for n, vs in self.infos.items()},
+            self.defaults,
+            self.plan_model,
+        )
+
+    @classmethod
+    def from_routes(cls, routes: tuple, specs: dict[str, ModelInfo]) -> Lineup:
+        by_signature, defaults, plan_model = routes
+        infos = {n: {v: specs[sig] for v, sig in vs.items()} for n, vs in by_signature.items()}
+        return cls(infos, defaults, plan_model)
+
+    def pick(
+        self, name: str | None, version: str | None, field: str = "model_version"
+    ) -> tuple[str, str, ModelInfo]:
+        """(name, version, info) of the served version a request names (None: the model's
+        default), or a 404 InputError."""
         if not self.infos:
             raise InputError(
                 None, "no model is loaded (POST /v2/repository/models/{name}/load)", 503, "not_ready"
@@ -51,8 +71,7 @@ class Lineup:
                 404,
                 "not_found",
             )
-        if not version:
-            return versions[self.defaults[name]]
+        version = version or self.defaults[name]
         info = versions.get(version)
         if info is None:
             raise InputError(
@@ -61,4 +80,4 @@ class Lineup:
                 404,
                 "not_found",
             )
-        return info
+        return name, version, info

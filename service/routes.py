@@ -80,10 +80,11 @@ async def model(
     if snap is None:
         raise ServiceError(503, "not_ready", "model is loading", retry_after=1)
     try:
-        info = snap.lineup.pick(None, version, "version")
+        name, version, _ = snap.lineup.pick(None, version, "version")
     except InputError as exc:
         raise ServiceError.from_input(exc) from None
-    served = snap.get(info.name, info.version)
+    served = snap.get(name, version)
+    info = served.info
     m = info.manifest
     default = snap.lineup.defaults[info.name]
     versions = [

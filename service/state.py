@@ -116,7 +116,7 @@ class State:
                 return decoder(body, *args, lineup=snap.lineup, settings=self.settings)
             watch = ClientWatch(request)
             try:
-                return await watch.result(snap.decoder.in_worker(decoder, body, *args))
+                return await watch.result(snap.decoder.in_worker(decoder, snap.lineup, body, *args))
             finally:
                 watch.close()
         except InputError as exc:

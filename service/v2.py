@@ -110,7 +110,8 @@ def build_router(get_state) -> APIRouter:
         if snap is None:
             raise ServiceError(503, "not_ready", "model is loading", retry_after=1)
         try:
-            return snap, snap.lineup.pick(name, version, "version")
+            name, version, _ = snap.lineup.pick(name, version, "version")
+            return snap, snap.get(name, version).info
         except InputError as exc:
             raise ServiceError.from_input(exc) from None
 
@@ -230,7 +231,7 @@ def decode_v2_body(
     """A v2 infer body (JSON, or JSON header + binary tensors) for model `name` (version: "" for
     the newest serving) -> (request id, {output: binary?}, one PlanJob per batch row). Runs in a
     decode worker for large bodies."""
-    info = lineup.pick(name, version, "version")
+    name, version, info = lineup.pick(name, version, "version")
     if header_length is None:
         header_len = len(body)
     # isdecimal, not isdigit: '²' is a digit that int() refuses.
@@ -263,7 +264,7 @@ def decode_v2_body(
     }
     tensors = _decode_inputs(req, memoryview(body)[header_len:], settings.max_body_bytes)
     deadline = arrival + settings.deadline_ms / 1000.0
-    return req.id, wanted, plan_jobs(info, settings, tensors, req.id, arrival, deadline)
+    return req.id, wanted, plan_jobs(info, (name, version), settings, tensors, req.id, arrival, deadline)
 
 
 def input_dtype(seen: dict, name: str, datatype: str) -> str:
@@ -316,10 +317,16 @@ def _decode_inputs(req: V2InferRequest, binary: memoryview, max_elements: int) -
 
 
 def plan_jobs(
-    info, settings, tensors: dict[str, np.ndarray], request_id, arrival: float, deadline: float
+    info,
+    served: tuple[str, str],
+    settings,
+    tensors: dict[str, np.ndarray],
+    request_id,
+    arrival: float,
+    deadline: float,
 ) -> list[PlanJob]:
-    """The planner graph's named input tensors (a batch) -> one PlanJob per row, each checked as
-    /plan checks its fields (HTTP and gRPC v2 alike)."""
+    """The planner graph's named input tensors (a batch) -> one PlanJob per row for the `served`
+    (name, version), each checked as /plan checks its fields (HTTP and gRPC v2 alike)."""
     needed = [f"{g}_{p}" for g, _ in info.groups for p in ("tokens", "mask")] + ["navi", "ego_state"]
     missing = [n for n in needed if n not in tensors]
     unknown = set(tensors) - set(needed) - {"candidates"}
@@ -366,8 +373,8 @@ def plan_jobs(
                 rule_filter=False,
                 arrival=arrival,
                 deadline=deadline,
-                model=info.name,
-                version=info.version,
+                model=served[0],
+                version=served[1],
             )
         )
     return jobs

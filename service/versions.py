@@ -24,7 +24,7 @@ from vadv2.contract.manifest import Manifest, ManifestError
 from .batcher import Batcher
 from .decoding import Decoder
 from .engine import Engine, ModelDirError, ModelInfo
-from .lineup import Lineup
+from .lineup import Lineup, signature
 from .settings import Settings
 
 log = logging.getLogger("vadv2.service")
@@ -241,6 +241,8 @@ class Catalog:
                 log.error("version %s/%s not loaded: %s", *key, exc)
                 continue
             self.failures.pop(key, None)
+            if old is not None and key[0] in old.lineup.defaults:
+                loaded.batcher.seed(old.default(key[0]).batcher)
             served[key] = loaded
             added.append(loaded)
             log.info("loaded %s version %s from %s in %.2f s", *key, path, loaded.load_seconds)
@@ -251,8 +253,12 @@ class Catalog:
         if old is not None and served.keys() == old.served.keys():
             return failed
         lineup = lineup_of(served, self.plan_model())
-        decoder = Decoder(lineup, self.settings)
-        await asyncio.to_thread(decoder.warm_up)
+        specs = {signature(s.info): s.info for s in served.values()}
+        if old is not None and specs.keys() <= old.decoder.specs.keys():
+            decoder = old.decoder  # these inputs decode as before: no new pool
+        else:
+            decoder = Decoder(specs, self.settings)
+            await asyncio.to_thread(decoder.warm_up)
         shadow = next((s for s in served.values() if s.role == "shadow"), None)
         snap = Snapshot(lineup, served, decoder, shadow)
         self.current = snap  # traffic moves here
@@ -280,7 +286,8 @@ class Catalog:
                 if id(s) not in live and s.batcher.running():
                     await asyncio.to_thread(s.batcher.drain, 5.0)
                     log.info("unloaded %s version %s", *s.key)
-            await asyncio.to_thread(snap.decoder.close)
+            if snap.decoder is not self.current.decoder:
+                await asyncio.to_thread(snap.decoder.close)
         self.retired = []
 
     async def close(self) -> None:

@@ -133,3 +133,23 @@ def test_with_nothing_queued_a_job_is_admitted_however_short_its_deadline(batche
     in_flight_admits, behind_queued_admits = asyncio.run(scenario())
     assert in_flight_admits, "refused behind a job in flight"
     assert not behind_queued_admits, "admitted behind a queued job"
+
+
+def test_a_new_version_starts_from_the_row_times_of_the_one_it_replaces(batcher_with):
+    """A swapped-in version's first rows run beside the old version's last ones (2x slower on a
+    shared CPU): alone in its window they would set its p90 and refuse a burst it can serve."""
+    old = batcher_with(TimedEngine([0.01]))
+    asyncio.run(burst(old, 40, deadline_s=30.0))
+    new = batcher_with(TimedEngine([0.2, 0.2, 0.01]))
+    new.seed(old)
+
+    async def scenario():
+        await burst(new, 2, deadline_s=30.0)  # the two slow first rows
+        return await burst(new, 20, deadline_s=1.0)
+
+    admitted, refused, lateness = asyncio.run(scenario())
+    assert refused == 0 and max(lateness) < 0, (admitted, refused, lateness)
+    fresh = batcher_with(TimedEngine([0.2, 0.2, 0.01]))
+    asyncio.run(burst(fresh, 2, deadline_s=30.0))
+    # What the seed prevents: unseeded, the two slow rows are the p90 a queue would be judged by.
+    assert fresh.row_seconds >= 0.15 and new.row_seconds < 0.05, (fresh.row_seconds, new.row_seconds)
