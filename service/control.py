@@ -25,7 +25,7 @@ from .decoding import read_body, validation_error
 from .engine import ModelDirError
 from .errors import ServiceError, documented
 from .protocol import RepositoryIndexEntry, RepositoryRequest, V2Error
-from .versions import model_names, version_dirs
+from .versions import Catalog, model_names, version_dirs
 
 log = logging.getLogger("vadv2.service")
 MAX_CONTROL_BODY = 64 << 10
@@ -132,30 +132,27 @@ def build_control_router(get_state) -> APIRouter:
                 )
         return entries
 
-    @router.post("/models/{name}/load")
-    async def load(name: str, request: Request) -> dict:
-        """Serve `name`'s versions as the policy picks them in its folder now."""
+    async def change(request: Request, name: str, catalog_call) -> dict:
         st = control(request, explicit=True)
         await _parameters(request, st)
         try:
-            await st.catalog.load(name)
+            await catalog_call(st.catalog, name)
         except InputError as exc:
             raise ServiceError.from_input(exc) from None
-        except ModelDirError as exc:
+        except ModelDirError as exc:  # a load's verification: nothing changed
             raise ServiceError(
                 400, "load_failed", f"{name} not loaded, the served versions are unchanged: {exc}"
             ) from None
         return {}
 
+    @router.post("/models/{name}/load")
+    async def load(name: str, request: Request) -> dict:
+        """Serve `name`'s versions as the policy picks them in its folder now."""
+        return await change(request, name, Catalog.load)
+
     @router.post("/models/{name}/unload")
     async def unload(name: str, request: Request) -> dict:
         """Stop serving every version of `name`, once the requests they hold are answered."""
-        st = control(request, explicit=True)
-        await _parameters(request, st)
-        try:
-            await st.catalog.unload(name)
-        except InputError as exc:
-            raise ServiceError.from_input(exc) from None
-        return {}
+        return await change(request, name, Catalog.unload)
 
     return router

@@ -88,7 +88,9 @@ async def closed_loop(url: str, payloads: list, concurrency: int, duration: floa
     return results
 
 
-async def swapping(url: str, name: str, candidate: Path, stash: Path, slot: Path, every: float, duration: float):
+async def swapping(
+    url: str, name: str, candidate: Path, stash: Path, slot: Path, every: float, duration: float
+):
     """Moves the candidate into the repository or out of it and loads, every `every` seconds ->
     [(start s, end s, version now serving)] relative to this phase's start."""
     swaps = []
@@ -119,7 +121,9 @@ def percentiles(latencies: list[float]) -> dict[str, float | None]:
     }
 
 
-async def measure(args, url: str, pid: int, payloads: list, name: str, candidate: Path, stash: Path, slot: Path):
+async def measure(
+    args, url: str, pid: int, payloads: list, name: str, candidate: Path, stash: Path, slot: Path
+):
     rss: list[tuple[float, float]] = []
     stop_sampling = asyncio.Event()
 
@@ -143,12 +147,24 @@ async def measure(args, url: str, pid: int, payloads: list, name: str, candidate
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--model-dir", default=str(default_model_dir()), help="the serving version (default: the shipped one)")
-    p.add_argument("--candidate", required=True, help="another version's export folder (<name>/<higher version>)")
-    p.add_argument("--duration", type=positive_number, default=60.0, help="seconds of the swap phase (default 60)")
-    p.add_argument("--baseline-s", type=positive_number, default=20.0, help="seconds without swaps first (default 20)")
-    p.add_argument("--swap-every", type=positive_number, default=5.0, help="seconds between swaps (default 5)")
-    p.add_argument("--concurrency", type=integer_at_least(1), default=4, help="closed-loop clients (default 4)")
+    p.add_argument(
+        "--model-dir", default=str(default_model_dir()), help="the serving version (default: the shipped one)"
+    )
+    p.add_argument(
+        "--candidate", required=True, help="another version's export folder (<name>/<higher version>)"
+    )
+    p.add_argument(
+        "--duration", type=positive_number, default=60.0, help="seconds of the swap phase (default 60)"
+    )
+    p.add_argument(
+        "--baseline-s", type=positive_number, default=20.0, help="seconds without swaps first (default 20)"
+    )
+    p.add_argument(
+        "--swap-every", type=positive_number, default=5.0, help="seconds between swaps (default 5)"
+    )
+    p.add_argument(
+        "--concurrency", type=integer_at_least(1), default=4, help="closed-loop clients (default 4)"
+    )
     p.add_argument("--out", default="runs/swap.json", help="JSON figures (default runs/swap.json)")
     args = p.parse_args()
     model_dir, candidate = Path(args.model_dir).resolve(), Path(args.candidate).resolve()
@@ -165,7 +181,15 @@ def main() -> int:
         slot = repo / served.name / cand.version
         port = free_port()
         url = f"http://127.0.0.1:{port}"
-        cmd = [sys.executable, "-m", "vadv2.service.cli", "--model-repository", str(repo), "--port", str(port)]
+        cmd = [
+            sys.executable,
+            "-m",
+            "vadv2.service.cli",
+            "--model-repository",
+            str(repo),
+            "--port",
+            str(port),
+        ]
         cmd += ["--model-control-mode", "explicit", "--allow-grpc", "false", "--log-level", "info"]
         proc = start(cmd, None, out.with_suffix(".log"))
         try:
@@ -179,7 +203,9 @@ def main() -> int:
     statuses: dict[str, int] = {}
     for *_, status, _ in loop:
         statuses[str(status)] = statuses.get(str(status), 0) + 1
-    overlapped = [lat for s, lat, status, _ in loop if any(s <= end and s + lat >= begin for begin, end, _ in swaps)]
+    overlapped = [
+        lat for s, lat, status, _ in loop if any(s <= end and s + lat >= begin for begin, end, _ in swaps)
+    ]
     during_swaps = [mb for t, mb in rss if any(begin <= t <= end for begin, end, _ in swaps)]
     report = {
         "cpu": cpu_model(),
@@ -189,7 +215,10 @@ def main() -> int:
         "concurrency": args.concurrency,
         "duration_s": args.duration,
         "swap_every_s": args.swap_every,
-        "baseline": {"requests": len(baseline), **percentiles([lat for _, lat, st, _ in baseline if st == 200])},
+        "baseline": {
+            "requests": len(baseline),
+            **percentiles([lat for _, lat, st, _ in baseline if st == 200]),
+        },
         "swap_phase": {
             "requests": len(loop),
             "statuses": statuses,
@@ -209,18 +238,24 @@ def main() -> int:
     sp, ov, base = report["swap_phase"], report["overlapping_a_swap"], report["baseline"]
     calls = [s["load_call_s"] for s in report["swaps"]]
     print(f"CPU: {report['cpu']} ({report['cores']} cores)")
-    print(f"baseline {args.baseline_s:.0f} s: {base['requests']} requests, p50 {base['p50_ms']:.0f} ms, p99 {base['p99_ms']:.0f} ms")
+    print(
+        f"baseline {args.baseline_s:.0f} s: {base['requests']} requests, p50 {base['p50_ms']:.0f} ms, p99 {base['p99_ms']:.0f} ms"
+    )
     print(
         f"swap phase {args.duration:.0f} s, {len(calls)} swaps: {sp['requests']} requests, {sp['not_200']} not 200 "
         f"({sp['statuses']}), versions {sp['versions']}; p50 {sp['p50_ms']:.0f} ms, p99 {sp['p99_ms']:.0f} ms, "
         f"max {sp['max_ms']:.0f} ms"
     )
     if ov["requests"]:
-        print(f"requests overlapping a swap: {ov['requests']}, p50 {ov['p50_ms']:.0f} ms, p99 {ov['p99_ms']:.0f} ms")
+        print(
+            f"requests overlapping a swap: {ov['requests']}, p50 {ov['p50_ms']:.0f} ms, p99 {ov['p99_ms']:.0f} ms"
+        )
     if calls:
         print(f"load calls: median {np.median(calls):.2f} s, max {max(calls):.2f} s")
     r = report["rss_mb"]
-    print(f"RSS (server + decode workers): one version {r['one_version']:.0f} MB, peak during swaps {r['peak_during_swaps'] or float('nan'):.0f} MB")
+    print(
+        f"RSS (server + decode workers): one version {r['one_version']:.0f} MB, peak during swaps {r['peak_during_swaps'] or float('nan'):.0f} MB"
+    )
     return 0 if sp["not_200"] == 0 else 1
 
 
