@@ -182,7 +182,16 @@ def main(argv: list[str] | None = None) -> int:
         if settings.model_repository is None:
             engine = Engine.from_settings(settings)
         else:
-            wanted = Catalog(settings, None, None).wanted()
+            catalog = Catalog(settings, None, None)
+            wanted = catalog.wanted()
+            if settings.shadow_version and all(role != "shadow" for _, role in wanted.values()):
+                # Not an error: in poll or explicit mode the folder may be exported later.
+                log.warning(
+                    "shadow_version %s is not a folder of %s/%s: no shadow until it is",
+                    settings.shadow_version,
+                    settings.model_repository,
+                    catalog.plan_model(),
+                )
             if not wanted:
                 raise ModelDirError(
                     f"{settings.model_repository}: no <name>/<version>/ folder matches version_policy "
