@@ -122,7 +122,7 @@ def build_control_router(get_state) -> APIRouter:
                     continue
                 failure = st.catalog.failures.get(key)
                 if failure is not None:
-                    reason = failure.reason
+                    reason = failure
                 elif name in st.catalog.unloaded:
                     reason = "unloaded"
                 else:

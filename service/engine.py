@@ -52,6 +52,13 @@ class ModelInfo:
         return self.manifest.config.dt
 
     @cached_property
+    def signature(self) -> str:
+        """What decoding a request for this version depends on: versions with one signature take
+        the same requests, so one decode pool serves them all (a swap between such versions
+        starts none). Cached: the shadow compares it per request, the decode routes per task."""
+        return repr((self.groups, self.d_model, self.vocabulary.shape[1:], self.dt, self.spec))
+
+    @cached_property
     def steps(self) -> list[float]:
         """Each waypoint's time from now, seconds."""
         return [(i + 1) * self.dt for i in range(self.vocabulary.shape[1])]

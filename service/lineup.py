@@ -10,15 +10,9 @@ from vadv2.contract.features import InputError
 from .engine import ModelInfo
 
 
-def signature(info: ModelInfo) -> str:
-    """What decoding a request for `info` depends on: versions with one signature take the same
-    requests, so one decode pool serves them all (a swap between such versions starts none)."""
-    return repr((info.groups, info.d_model, info.vocabulary.shape[1:], info.dt, info.spec))
-
-
 def same_inputs(a: ModelInfo, b: ModelInfo) -> bool:
     """Whether a request decoded for `a` can run on `b` unchanged (what the shadow needs)."""
-    return signature(a) == signature(b)
+    return a.signature == b.signature
 
 
 @dataclass
@@ -42,7 +36,7 @@ class Lineup:
         """This lineup without its infos, each named by its signature (small: sent with every
         decode task)."""
         return (
-            {n: {v: signature(i) for v, i in vs.items()} for n, vs in self.infos.items()},
+            {n: {v: i.signature for v, i in vs.items()} for n, vs in self.infos.items()},
             self.defaults,
             self.plan_model,
         )

@@ -15,7 +15,7 @@ import asyncio
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 from vadv2.contract.features import InputError
@@ -24,7 +24,7 @@ from vadv2.contract.manifest import Manifest, ManifestError
 from .batcher import Batcher
 from .decoding import Decoder
 from .engine import Engine, ModelDirError, ModelInfo
-from .lineup import Lineup, signature
+from .lineup import Lineup
 from .settings import Settings
 
 log = logging.getLogger("vadv2.service")
@@ -97,12 +97,6 @@ class Snapshot:
         return self.served[(name, self.lineup.defaults[name])]
 
 
-@dataclass
-class Failure:
-    reason: str
-    at: float = field(default_factory=time.time)
-
-
 class Catalog:
     """Loads the versions the settings ask for, publishes them as snapshots, retires the ones
     left out. One change at a time (`lock`); requests never wait for it."""
@@ -113,7 +107,7 @@ class Catalog:
         self.on_change = on_change  # (snapshot) -> None: metrics, after each publish
         self.current: Snapshot | None = None
         self.retired: list[Snapshot] = []
-        self.failures: dict[tuple[str, str], Failure] = {}
+        self.failures: dict[tuple[str, str], str] = {}  # why a version failed its last load
         self.unloaded: set[str] = set()  # models unloaded by a control call, left alone by polls
         self.lock = asyncio.Lock()
 
@@ -236,7 +230,7 @@ class Catalog:
             try:
                 loaded = await asyncio.to_thread(self._load, path, key, role, preloaded)
             except ModelDirError as exc:
-                self.failures[key] = Failure(str(exc))
+                self.failures[key] = str(exc)
                 failed.append(str(exc))
                 log.error("version %s/%s not loaded: %s", *key, exc)
                 continue
@@ -253,7 +247,7 @@ class Catalog:
         if old is not None and served.keys() == old.served.keys():
             return failed
         lineup = lineup_of(served, self.plan_model())
-        specs = {signature(s.info): s.info for s in served.values()}
+        specs = {s.info.signature: s.info for s in served.values()}
         if old is not None and specs.keys() <= old.decoder.specs.keys():
             decoder = old.decoder  # these inputs decode as before: no new pool
         else:
