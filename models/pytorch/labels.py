@@ -70,15 +70,20 @@ def prepare_labels(
         if config.conflict_headway_s
         else b""
     )
-    key = hashlib.sha256(vocab.tobytes() + split.arrays["trajectory"].tobytes() + headway).hexdigest()[:16]
+    # The deterministic planner's regression loss never reads conflicts: it skips labelling them.
+    conflicts = config.planner == "probabilistic"
+    key = hashlib.sha256(
+        vocab.tobytes() + split.arrays["trajectory"].tobytes() + headway + bytes([conflicts])
+    ).hexdigest()[:16]
     if path.exists():
         with np.load(path) as cached:
             if str(cached["key"]) == key:
                 return {k: cached[k] for k in ("target_index", "conflict_bits")}
     start = time.perf_counter()
-    labels = compute_labels(split, vocab, workers, config.dt, config.conflict_headway_s)
+    labels = compute_labels(split, vocab, workers, config.dt, config.conflict_headway_s, conflicts)
     np.savez(path, key=key, **labels)
-    log.info("conflict labels for %d samples in %.0f s -> %s", len(split), time.perf_counter() - start, path)
+    what = "conflict labels" if conflicts else "best matches (no conflicts: deterministic planner)"
+    log.info("%s for %d samples in %.0f s -> %s", what, len(split), time.perf_counter() - start, path)
     return labels
 
 

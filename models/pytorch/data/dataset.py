@@ -101,10 +101,15 @@ def compute_labels(
     workers: int = 2,
     dt: float = 0.5,
     headway: tuple[float, ...] = (),
+    conflicts: bool = True,
 ) -> dict[str, np.ndarray]:
     """Best-match index (S,) and conflict labels packed as bits (S, ceil(N/8)) for a split;
-    `headway` (seconds) adds closing-too-fast conflicts at waypoints `dt` apart."""
+    `headway` (seconds) adds closing-too-fast conflicts at waypoints `dt` apart. Without
+    `conflicts` every bit is 0 (for a loss that reads none)."""
     target_index = best_match(split.arrays["trajectory"], vocabulary)
+    if not conflicts:
+        bits = np.zeros((len(split), -(-len(vocabulary) // 8)), np.uint8)
+        return {"target_index": target_index, "conflict_bits": bits}
     chunks = np.array_split(np.arange(len(split)), max(workers * 8, 1))
     jobs = [{k: split.arrays[k][c] for k in CONFLICT_KEYS} for c in chunks if len(c)]
     n = len(jobs)
