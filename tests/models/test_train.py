@@ -26,7 +26,10 @@ def test_training_learns_and_records_provenance(tiny_run):
 
 def test_only_the_probabilistic_planner_labels_conflicts(tiny_run, tiny_baseline):
     # Same vocabulary and data: the same best matches; the baseline's loss reads no conflicts.
-    with np.load(tiny_run / "labels-train.npz") as vadv2, np.load(tiny_baseline.parent / "labels-train.npz") as det:
+    with (
+        np.load(tiny_run / "labels-train.npz") as vadv2,
+        np.load(tiny_baseline.parent / "labels-train.npz") as det,
+    ):
         np.testing.assert_array_equal(vadv2["target_index"], det["target_index"])
         assert vadv2["conflict_bits"].any() and not det["conflict_bits"].any()
         assert vadv2["conflict_bits"].shape == det["conflict_bits"].shape
