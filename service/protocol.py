@@ -195,6 +195,12 @@ class Confidence(BaseModel):
     normalized_entropy: float = Field(
         description="entropy of the distribution / log(N): 0 certain, 1 uniform"
     )
+    conflict: float | None = Field(
+        default=None,
+        description="probability mass of the 256 most probable trajectories that conflict with the scene "
+        "encoder's own predicted agents or lanes (0 clear, 1 every likely plan conflicts); image requests "
+        "only, null for scene-token requests",
+    )
 
 
 class Decision(BaseModel):

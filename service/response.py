@@ -15,9 +15,30 @@ from .engine import ModelInfo
 from .pipeline import PlanJob
 from .protocol import Confidence, PlanResponse
 
+# The conflict signal checks this many of the most probable trajectories, not all N: they hold
+# nearly all the mass, and checking 4,096 costs up to ~14 ms on the event loop.
+CONFLICT_TOP = 256
 
-def confidence_of(probs: np.ndarray) -> Confidence:
-    """probs: (N + K,) one distribution."""
+
+def conflict_mass(
+    probs: np.ndarray,
+    trajectories: np.ndarray,
+    perception: dict[str, np.ndarray],
+    flags: np.ndarray | None = None,
+) -> float:
+    """probs: (N,) over trajectories (N, T, 2) -> the mass of the CONFLICT_TOP most probable that
+    conflict with the perceived scene. flags: (N,) the same check already run on all N."""
+    likely = np.argpartition(-probs, min(CONFLICT_TOP, len(probs)) - 1)[:CONFLICT_TOP]  # (M,)
+    hit = (
+        flags[likely]
+        if flags is not None
+        else perceived_conflicts(trajectories[likely], perception, MAP_AHEAD)
+    )
+    return float(probs[likely][hit].sum())
+
+
+def confidence_of(probs: np.ndarray, conflict: float | None = None) -> Confidence:
+    """probs: (N + K,) one distribution; conflict: its conflict mass where perception exists."""
     top2 = np.partition(probs, -2)[-2:] if len(probs) > 1 else np.array([0.0, probs[0]])
     # p log p -> 0 as p -> 0: a zero probability meets log(tiny) and adds 0. One pass, no mask:
     # the first numpy calls after a planner run are the slow ones (cold caches), so fewer pay.
@@ -28,6 +49,7 @@ def confidence_of(probs: np.ndarray) -> Confidence:
         top1=float(top2[1]),
         margin=float(top2[1] - top2[0]),
         normalized_entropy=entropy / math.log(len(probs)) if len(probs) > 1 else 0.0,
+        conflict=conflict,
     )
 
 
@@ -41,7 +63,8 @@ def encode(job: PlanJob, row: dict[str, np.ndarray], info: ModelInfo, started: f
     n = len(vocab_probs)
     ranked_probs, report = probs, None
     consistent = job.previous_plan is not None and job.consistency_weight > 0
-    if consistent or job.rule_filter:
+    perceived = "agent_logits" in row  # an image request: the encoder's predictions are in the row
+    if consistent or job.rule_filter or perceived:
         everything = np.concatenate([info.vocabulary, job.candidates])  # (N + K, T, 2)
     if consistent:
         distance = plan_distance(everything, info.dt, job.previous_plan)  # (N + K,)
@@ -53,6 +76,9 @@ def encode(job: PlanJob, row: dict[str, np.ndarray], info: ModelInfo, started: f
         if kept:
             # Conflicting entries rank below every real one.
             ranked_probs = np.where(conflict, -np.inf, ranked_probs)
+    conflict_signal = (
+        conflict_mass(probs, everything, row, conflict if job.rule_filter else None) if perceived else None
+    )
     k = min(job.top_k, report["kept"] if report is not None and report["kept"] else len(probs))
     top = np.argpartition(-ranked_probs, k - 1)[:k]
     top = top[np.argsort(-ranked_probs[top], kind="stable")]
@@ -73,7 +99,7 @@ def encode(job: PlanJob, row: dict[str, np.ndarray], info: ModelInfo, started: f
             }
         )
     # Confidence is the model's, over the unfiltered distribution (the paper's switching signal).
-    conf = confidence_of(probs)
+    conf = confidence_of(probs, conflict_signal)
     learned = conf.top1 >= job.threshold
     reason = f"top-1 probability {conf.top1:.4f} {'>=' if learned else '<'} threshold {job.threshold:.4f}"
     if report is not None and report["all_conflicting"]:

@@ -32,6 +32,12 @@ class Confidence:
     top1: float
     margin: float
     normalized_entropy: float
+    # Mass of the likely plans that conflict with the model's own predicted scene (image requests).
+    conflict: float | None = None
+
+
+# Read by name, so a server that adds a signal does not break this SDK.
+CONFIDENCE_FIELDS = ("top1", "margin", "normalized_entropy", "conflict")
 
 
 @dataclass(frozen=True)
@@ -91,7 +97,7 @@ class Plan:
             probabilities=np.array([t["probability"] for t in ranked], np.float32),
             sources=[t["source"] for t in ranked],
             indices=np.array([t["index"] for t in ranked]),
-            confidence=Confidence(**body["confidence"]),
+            confidence=Confidence(**{k: body["confidence"].get(k) for k in CONFIDENCE_FIELDS}),
             decision=body["decision"]["use"],
             threshold=body["decision"]["threshold"],
             reason=body["decision"]["reason"],

@@ -58,3 +58,25 @@ def test_signal_quality_marks_the_steps_within_3_s_of_an_incident():
     assert q["top1"]["auroc"] > 0.9
     assert q["margin"]["auroc"] < q["top1"]["auroc"]  # the margin here says nothing
     assert q["clean_fallback_at_threshold"] == pytest.approx(1 / 17)
+
+
+def test_signal_quality_reads_the_conflict_column_and_skips_it_where_missing():
+    def episode(signals, crash=None):
+        return {
+            "signals": signals,
+            "crashed": crash is not None,
+            "crash_time_s": crash,
+            "offroad_starts_s": [],
+        }
+
+    # The conflict mass rises within 3 s of the crash while the top-1 stays flat.
+    crashed = episode([[t, 0.5, 0.2, 0.3, 0.9 if t >= 2 else 0.1] for t in (1.0, 2.0, 3.0, 4.0)], crash=5.0)
+    clean = episode([[t, 0.5, 0.2, 0.3, 0.1] for t in (1.0, 2.0, 3.0, 4.0)])
+    q = scoring.signal_quality([crashed, clean], threshold=0.2)
+    assert q["conflict"]["auroc"] == 1.0 and q["top1"]["auroc"] == 0.5
+    # A step without perception (None) leaves the signal out; four-column reports still read.
+    lacking = episode([[1.0, 0.5, 0.2, 0.3, None], [2.0, 0.4, 0.2, 0.3, 0.2]], crash=3.0)
+    assert scoring.signal_quality([lacking, clean], 0.2)["conflict"]["auroc"] is None
+    old = episode([[1.0, 0.5, 0.2, 0.3], [4.0, 0.1, 0.2, 0.3]], crash=5.0)
+    q = scoring.signal_quality([old], 0.2)
+    assert q["top1"]["auroc"] == 1.0 and q["conflict"]["auroc"] is None

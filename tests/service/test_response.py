@@ -1,11 +1,13 @@
-"""The confidence block of a response: top-1, margin and normalised entropy of one distribution."""
+"""The confidence block of a response: top-1, margin, normalised entropy and conflict mass of one
+distribution."""
 
 import math
 
 import numpy as np
 import pytest
 
-from vadv2.service.response import confidence_of
+from vadv2.contract.conflict import MAP_AHEAD
+from vadv2.service.response import CONFLICT_TOP, confidence_of, conflict_mass
 
 
 def test_confidence_of_uniform_one_hot_and_single():
@@ -29,3 +31,35 @@ def test_confidence_of_two_way_tie_has_no_margin():
     assert conf.top1 == pytest.approx(0.4) and conf.margin == 0.0
     expected = -(2 * 0.1 * math.log(0.1) + 2 * 0.4 * math.log(0.4)) / math.log(4)
     assert conf.normalized_entropy == pytest.approx(expected, rel=1e-5)
+
+
+def straight(lateral_end: float) -> np.ndarray:
+    """(T, 2) at 20 m/s for 3 s, drifting linearly to `lateral_end` metres left."""
+    k = np.arange(1, 7)
+    return np.stack([10.0 * k, lateral_end * k / 6], -1).astype(np.float32)
+
+
+def test_conflict_mass_sums_the_likely_plans_that_meet_the_perceived_scene():
+    # One car standing 40 m ahead in our lane; lanes at y = 0 and y = 4.
+    perception = {
+        "agent_logits": np.array([4.0]),
+        "agent_boxes": np.array([[40, 0, 5, 2, 1, 0]], np.float32),
+        "agent_motion": np.zeros((1, 1, 6, 2), np.float32),  # (Q, modes, T, 2)
+        "agent_mode_logits": np.zeros((1, 1)),
+        "map_logits": np.array([[3.0, -3.0], [3.0, -3.0]]),
+        "map_points": np.stack(
+            [np.stack([np.linspace(-20, MAP_AHEAD, 10), np.full(10, y)], -1) for y in (0.0, 4.0)]
+        ),
+    }
+    blocked, left, off = straight(0.0), straight(4.0), straight(-3.0)
+    trajs = np.stack([blocked, left, off])  # (3, T, 2)
+    probs = np.array([0.5, 0.3, 0.2], np.float32)
+    assert conflict_mass(probs, trajs, perception) == pytest.approx(0.7)  # blocked + off-road
+    assert conflict_mass(probs, trajs, perception, flags=np.array([False, True, False])) == pytest.approx(0.3)
+    # Only the CONFLICT_TOP most probable count: a conflicting entry below them adds nothing.
+    n = CONFLICT_TOP + 1
+    many = np.stack([left] * (n - 1) + [blocked])  # (n, T, 2)
+    likely_first = np.r_[np.full(n - 1, 0.999 / (n - 1)), 0.001].astype(np.float32)
+    assert conflict_mass(likely_first, many, perception) == 0.0
+    blocked_first = np.r_[np.full(n - 1, 0.5 / (n - 1)), 0.5].astype(np.float32)
+    assert conflict_mass(blocked_first, many, perception) == pytest.approx(0.5)

@@ -51,6 +51,7 @@ def test_plan_from_encoded_scene(live_server, info):
     assert probs == sorted(probs, reverse=True) and body["confidence"]["top1"] == probs[0]
     assert body["confidence"]["margin"] == pytest.approx(probs[0] - probs[1])
     assert 0 <= body["confidence"]["normalized_entropy"] <= 1
+    assert "conflict" not in body["confidence"]  # scene tokens: no perception to check against
     wp = body["trajectories"][0]["waypoints"]
     assert [w["t"] for w in wp] == [0.5, 1.0, 1.5, 2.0, 2.5, 3.0]
     assert body["decision"]["use"] in ("learned", "fallback") and body["model"]["checksum"]
@@ -136,6 +137,11 @@ def test_rule_filter_ranks_only_trajectories_clear_of_the_predicted_scene(live_s
     expected = [i for i in np.argsort(-probs, kind="stable") if not conflict[i]][:8]
     assert [t["index"] for t in filtered["trajectories"]] == expected
     assert filtered["confidence"] == plain["confidence"]
+    # The conflict signal, with or without the filter: the same check on the most probable entries.
+    likely = np.argsort(-probs, kind="stable")[:256]
+    assert plain["confidence"]["conflict"] == pytest.approx(
+        float(probs[likely][conflict[likely]].sum()), abs=1e-6
+    )
 
 
 def test_candidates_are_scored_beside_the_vocabulary(live_server, info):

@@ -44,8 +44,9 @@ class Episode:
     comfort: float  # share of the 0.1 s samples within nuPlan's comfort bounds (scoring.COMFORT_BOUNDS)
     plan_hz: int
     latency_ms: list[float]
-    # (t s, top-1 p, margin, normalised entropy) at every step the learned planner answered: what
-    # scoring.signal_quality reads to ask whether low confidence comes before a collision.
+    # (t s, top-1 p, margin, normalised entropy, conflict mass or None) at every step the learned
+    # planner answered: what scoring.signal_quality reads to ask whether low confidence comes
+    # before a collision.
     signals: list[list[float]]
     offroad_starts_s: list[float]
 
@@ -188,7 +189,7 @@ def run_episode(
             )
             latency_ms = (time.perf_counter() - start) * 1000.0
             c = plan.confidence
-            signals.append([round(ego.clock, 2), c.top1, c.margin, c.normalized_entropy])
+            signals.append([round(ego.clock, 2), c.top1, c.margin, c.normalized_entropy, c.conflict])
         if plan is not None:
             steps += 1
             fallbacks += not plan.use_learned
@@ -226,7 +227,7 @@ def run_episode(
         comfort=comfortable,
         plan_hz=settings.plan_hz,
         latency_ms=[round(x, 2) for x in latency],
-        signals=[[round(float(x), 4) for x in row] for row in signals],
+        signals=[[None if x is None else round(float(x), 4) for x in row] for row in signals],
         offroad_starts_s=ego.offroad_starts,
     )
 

@@ -8,7 +8,7 @@ import numpy as np
 from vadv2_client import Plan
 
 from .control import plan_to_world
-from .scoring import MAX_FALLBACK
+from .scoring import MAX_FALLBACK, SIGNALS
 
 GIF_VIEW = {"screen_width": 720, "screen_height": 160, "scaling": 4.5, "centering_position": [0.2, 0.5]}
 
@@ -111,8 +111,10 @@ def markdown(report: dict) -> str:
             "| signal | AUROC | fallback on clean episodes at 80 % recall |",
             "| --- | --- | --- |",
         ]
-        for name in ("top1", "margin", "entropy"):
-            row = quality[name]
+        for name in SIGNALS:
+            row = quality.get(name)
+            if row is None:  # a report from before the signal existed
+                continue
             cells = [
                 "-" if row[k] is None else f.format(row[k])
                 for k, f in (("auroc", "{:.3f}"), ("clean_fallback_at_80pct_recall", "{:.1%}"))

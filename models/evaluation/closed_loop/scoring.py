@@ -79,8 +79,15 @@ def auroc(scores: np.ndarray, positive: np.ndarray) -> float | None:
 
 
 # Each signal as an alarm, higher meaning "hand over": low top-1 probability, low margin between
-# the first two plans, high normalised entropy.
-SIGNALS = {"top1": lambda s: -s[:, 1], "margin": lambda s: -s[:, 2], "entropy": lambda s: s[:, 3]}
+# the first two plans, high normalised entropy, high mass on plans that conflict with the model's
+# own predicted scene.
+SIGNALS = {
+    "top1": lambda s: -s[:, 1],
+    "margin": lambda s: -s[:, 2],
+    "entropy": lambda s: s[:, 3],
+    "conflict": lambda s: s[:, 4],
+}
+SIGNAL_COLUMNS = 5  # t, top1, margin, entropy, conflict (NaN where the planner had no perception)
 
 
 def signal_quality(episodes: list[dict], threshold: float, horizon: float = WARNING_HORIZON_S) -> dict:
@@ -91,7 +98,9 @@ def signal_quality(episodes: list[dict], threshold: float, horizon: float = WARN
     that catches 80 % of the steps before an incident)."""
     steps, positive, clean = [], [], []
     for e in episodes:
-        rows = np.asarray(e["signals"], np.float64).reshape(-1, 4)  # (steps, [t, top1, margin, entropy])
+        rows = np.asarray(e["signals"], np.float64).reshape(len(e["signals"]), -1)  # (steps, [t, top1, ...])
+        # Reports written before the conflict column have 4.
+        rows = np.pad(rows, ((0, 0), (0, SIGNAL_COLUMNS - rows.shape[1])), constant_values=np.nan)
         incidents = np.array(([e["crash_time_s"]] if e["crashed"] else []) + e["offroad_starts_s"])
         t = rows[:, :1]
         before = (
@@ -113,6 +122,9 @@ def signal_quality(episodes: list[dict], threshold: float, horizon: float = WARN
     }
     for name, alarm in SIGNALS.items():
         score = alarm(rows)
+        if np.isnan(score).any():  # a signal some steps lack is not compared
+            out[name] = {"auroc": None, "clean_fallback_at_80pct_recall": None}
+            continue
         level = np.percentile(score[positive], 20) if positive.any() else None
         out[name] = {
             "auroc": auroc(score, positive),
