@@ -14,7 +14,7 @@ import json
 import random
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -34,10 +34,6 @@ class Confidence:
     normalized_entropy: float
     # Mass of the likely plans that conflict with the model's own predicted scene (image requests).
     conflict: float | None = None
-
-
-# Read by name, so a server that adds a signal does not break this SDK.
-CONFIDENCE_FIELDS = ("top1", "margin", "normalized_entropy", "conflict")
 
 
 @dataclass(frozen=True)
@@ -97,7 +93,8 @@ class Plan:
             probabilities=np.array([t["probability"] for t in ranked], np.float32),
             sources=[t["source"] for t in ranked],
             indices=np.array([t["index"] for t in ranked]),
-            confidence=Confidence(**{k: body["confidence"].get(k) for k in CONFIDENCE_FIELDS}),
+            # Read by field name, so a server that adds a signal does not break this SDK.
+            confidence=Confidence(**{f.name: body["confidence"].get(f.name) for f in fields(Confidence)}),
             decision=body["decision"]["use"],
             threshold=body["decision"]["threshold"],
             reason=body["decision"]["reason"],
