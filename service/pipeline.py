@@ -47,6 +47,7 @@ class PlanJob:
     timings: dict[str, float] = field(default_factory=dict)
     previous_plan: np.ndarray | None = None  # (M, 3) float32 rows of (t s from now, x, y), ego frame
     consistency_weight: float = 0.0
+    conflict_threshold: float | None = None  # image requests: fall back above this conflict mass
     model: str = ""  # the served model and version the job was decoded for
     version: str = ""
 
@@ -214,6 +215,12 @@ def decode(
     if has_images and masks:
         raise InputError(masks[0], "masks go with an encoded scene; images need none")
     rule_filter = getattr(req, "rule_filter", False)
+    conflict_threshold = getattr(req, "conflict_threshold", None)
+    if conflict_threshold is not None and not has_images:
+        raise InputError(
+            "conflict_threshold",
+            "needs images: the conflict mass checks plans against the encoder's predicted agents and lanes",
+        )
     if rule_filter and not has_images:
         raise InputError(
             "rule_filter",
@@ -261,6 +268,9 @@ def decode(
         decode_ms=(time.perf_counter() - start) * 1000.0,
         previous_plan=previous,
         consistency_weight=req.consistency_weight or 0.0,
+        conflict_threshold=(settings.conflict_threshold if conflict_threshold is None else conflict_threshold)
+        if has_images
+        else None,
     )
 
 

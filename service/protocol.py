@@ -151,6 +151,13 @@ class ImagePlanRequest(PlanInputs):
         description="rule-based wrapper: drop trajectories that hit the encoder's predicted agents (along their "
         "most likely motion) or leave its predicted lanes before ranking",
     )
+    conflict_threshold: Number | None = Field(
+        None,
+        ge=0,
+        le=1,
+        description="fall back when the confidence's conflict mass exceeds this (1: never); absent: the "
+        "server's conflict_threshold",
+    )
 
 
 def _plan_form(value: Any) -> str:
@@ -173,6 +180,7 @@ class PlanRequest(PlanOptions):
     navi: str | Integer | list[Number] | None = None
     ego_state: dict[str, Number] | list[Number] | None = None
     rule_filter: Flag = False
+    conflict_threshold: Number | None = Field(None, ge=0, le=1)
 
 
 class Waypoint(BaseModel):
@@ -208,6 +216,11 @@ class Decision(BaseModel):
         description="which planner drives: learned (the top-1 trajectory) or fallback (hand over to the rule-based planner)"
     )
     threshold: float
+    conflict_threshold: float | None = Field(
+        None,
+        description="the conflict mass above which the decision is fallback (image requests); null for "
+        "scene-token requests",
+    )
     reason: str
 
 

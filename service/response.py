@@ -102,6 +102,9 @@ def encode(job: PlanJob, row: dict[str, np.ndarray], info: ModelInfo, started: f
     conf = confidence_of(probs, conflict_signal)
     learned = conf.top1 >= job.threshold
     reason = f"top-1 probability {conf.top1:.4f} {'>=' if learned else '<'} threshold {job.threshold:.4f}"
+    if learned and conf.conflict is not None and conf.conflict > job.conflict_threshold:
+        learned = False
+        reason = f"conflict mass {conf.conflict:.4f} > conflict threshold {job.conflict_threshold:.4f}"
     if report is not None and report["all_conflicting"]:
         learned, reason = False, "every trajectory conflicts with the predicted agents or lanes"
     encode_ms = (time.perf_counter() - t0) * 1000.0
@@ -114,6 +117,7 @@ def encode(job: PlanJob, row: dict[str, np.ndarray], info: ModelInfo, started: f
             "decision": {
                 "use": "learned" if learned else "fallback",
                 "threshold": job.threshold,
+                "conflict_threshold": job.conflict_threshold,
                 "reason": reason,
             },
             "model": {"name": info.name, "version": info.version, "checksum": info.checksum},

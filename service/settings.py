@@ -10,7 +10,7 @@ from pathlib import Path
 from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from vadv2.contract.manifest import DEFAULT_CONFIDENCE_THRESHOLD
+from vadv2.contract.manifest import DEFAULT_CONFIDENCE_THRESHOLD, DEFAULT_CONFLICT_THRESHOLD
 
 VERSION_POLICY = r"^(all|latest:[1-9][0-9]{0,3}|specific:[0-9]{1,9}(,[0-9]{1,9})*)$"
 
@@ -100,6 +100,12 @@ class Settings(BaseSettings):
         ge=0,
         le=1,
         description="top-1 probability below which the decision is fallback",
+    )
+    conflict_threshold: float = Field(
+        DEFAULT_CONFLICT_THRESHOLD,
+        ge=0,
+        le=1,
+        description="conflict mass (image requests) above which the decision is fallback; 1: never",
     )
     threshold_min: float = Field(0.0, ge=0, le=1, description="lowest threshold a request may ask for")
     threshold_max: float = Field(0.5, ge=0, le=1, description="highest threshold a request may ask for")

@@ -55,6 +55,7 @@ class Plan:
     timings: dict
     distribution: np.ndarray | None = None
     rule_filter: dict | None = None  # {"dropped", "kept", "all_conflicting"} when asked for
+    conflict_threshold: float | None = None  # image requests: the conflict mass above which it falls back
     raw: dict = field(default_factory=dict, repr=False)
 
     @property
@@ -104,6 +105,7 @@ class Plan:
             if body.get("distribution") is None
             else np.asarray(body["distribution"], np.float32),
             rule_filter=body.get("rule_filter"),
+            conflict_threshold=body["decision"].get("conflict_threshold"),
             raw=body,
         )
 
@@ -138,6 +140,7 @@ def build_plan_body(
     deadline_ms: float | None = None,
     request_id: str | None = None,
     rule_filter: bool = False,
+    conflict_threshold: float | None = None,
     previous_plan: np.ndarray | None = None,
     consistency_weight: float | None = None,
     model_version: str | None = None,
@@ -154,6 +157,7 @@ def build_plan_body(
         "deadline_ms": deadline_ms,
         "request_id": request_id,
         "rule_filter": rule_filter or None,
+        "conflict_threshold": conflict_threshold,
         "consistency_weight": consistency_weight,
         "model_version": model_version,
     }

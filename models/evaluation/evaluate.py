@@ -279,6 +279,11 @@ def main(argv: list[str] | None = None) -> int:
         "--threshold", type=probability, help="confidence threshold of vadv2-switch (default: the service's)"
     )
     cl.add_argument(
+        "--conflict-threshold",
+        type=probability,
+        help="vadv2-switch also falls back where the conflict mass exceeds this (default: the service's)",
+    )
+    cl.add_argument(
         "--thresholds",
         type=probabilities,
         help="comma-separated thresholds for the switching study (vadv2-switch at each)",

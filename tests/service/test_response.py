@@ -1,13 +1,19 @@
-"""The confidence block of a response: top-1, margin, normalised entropy and conflict mass of one
-distribution."""
+"""The confidence block of a response (top-1, margin, normalised entropy and conflict mass of one
+distribution) and the learned/fallback decision made from it."""
 
 import math
+import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from vadv2.contract.conflict import MAP_AHEAD
-from vadv2.service.response import CONFLICT_TOP, confidence_of, conflict_mass
+from vadv2.service.engine import load_manifest
+from vadv2.service.pipeline import decode
+from vadv2.service.protocol import PlanRequest
+from vadv2.service.response import CONFLICT_TOP, confidence_of, conflict_mass, encode
+from vadv2.service.settings import Settings
 
 
 def test_confidence_of_uniform_one_hot_and_single():
@@ -63,3 +69,45 @@ def test_conflict_mass_sums_the_likely_plans_that_meet_the_perceived_scene():
     assert conflict_mass(likely_first, many, perception) == 0.0
     blocked_first = np.r_[np.full(n - 1, 0.5 / (n - 1)), 0.5].astype(np.float32)
     assert conflict_mass(blocked_first, many, perception) == pytest.approx(0.5)
+
+
+def test_the_conflict_threshold_hands_over_where_the_likely_plans_meet_the_scene(tiny_model_dir):
+    """The decision of an image request, from the encoder's perception of one car ahead: the
+    conflict mass (0.7, the blocked and the off-road plan) against the conflict threshold."""
+    info = load_manifest(tiny_model_dir)
+    steps = info.manifest.config.num_waypoints
+    blocked, left, off = straight(0.0), straight(4.0), straight(-3.0)
+    info = replace(info, vocabulary=np.stack([blocked, left, off])[:, :steps])  # (3, T, 2)
+    row = {
+        "probabilities": np.array([0.5, 0.3, 0.2], np.float32),
+        "candidate_probabilities": np.zeros(0, np.float32),
+        "agent_logits": np.array([4.0]),
+        "agent_boxes": np.array([[40, 0, 5, 2, 1, 0]], np.float32),
+        "agent_motion": np.zeros((1, 1, steps, 2), np.float32),
+        "agent_mode_logits": np.zeros((1, 1)),
+        "map_logits": np.array([[3.0, -3.0], [3.0, -3.0]]),
+        "map_points": np.stack(
+            [np.stack([np.linspace(-20, MAP_AHEAD, 10), np.full(10, y)], -1) for y in (0.0, 4.0)]
+        ),
+    }
+    images = np.zeros(info.spec.image_shape, np.uint8)
+    settings = Settings(model_dir=tiny_model_dir)
+
+    def decide(**options):
+        request = PlanRequest(navi=0, ego_state=[20, 0, 0, 0, 0], confidence_threshold=0.0, **options)
+        job = decode(request, {"images": images}, info, settings, time.monotonic())
+        return encode(job, row, info, time.monotonic())
+
+    default = decide()
+    assert default.confidence.conflict == pytest.approx(0.7)
+    assert (default.decision.use, default.decision.conflict_threshold) == (
+        "learned",
+        1.0,
+    )  # never, unless set
+    below = decide(conflict_threshold=0.6)
+    assert (
+        below.decision.use == "fallback"
+        and "conflict mass 0.7000 > conflict threshold 0.6000" in below.decision.reason
+    )
+    assert below.trajectories[0].index == 0  # the ranking is the model's either way
+    assert decide(conflict_threshold=0.7).decision.use == "learned"  # at the threshold it still drives

@@ -139,9 +139,11 @@ def test_rule_filter_ranks_only_trajectories_clear_of_the_predicted_scene(live_s
     assert filtered["confidence"] == plain["confidence"]
     # The conflict signal, with or without the filter: the same check on the most probable entries.
     likely = np.argsort(-probs, kind="stable")[:256]
-    assert plain["confidence"]["conflict"] == pytest.approx(
-        float(probs[likely][conflict[likely]].sum()), abs=1e-6
-    )
+    mass = plain["confidence"]["conflict"]
+    assert mass == pytest.approx(float(probs[likely][conflict[likely]].sum()), abs=1e-6)
+    assert plain["decision"]["conflict_threshold"] == 1.0  # the server's default: never falls back on it
+    asked = post(live_server, {**body, "conflict_threshold": 0.25}).json()
+    assert asked["decision"]["conflict_threshold"] == 0.25 and asked["confidence"] == plain["confidence"]
 
 
 def test_candidates_are_scored_beside_the_vocabulary(live_server, info):
@@ -172,6 +174,7 @@ def test_candidates_are_scored_beside_the_vocabulary(live_server, info):
         ({"unexpected": 1}, "unexpected"),
         ({"candidates": [[[0.0, 0.0]]]}, "candidates"),
         ({"rule_filter": True}, "rule_filter"),
+        ({"conflict_threshold": 0.5}, "conflict_threshold"),
     ],
 )
 def test_bad_fields_get_422_naming_the_field(live_server, info, change, field):

@@ -66,11 +66,15 @@ def run(args) -> int:
     except (ValueError, OSError) as exc:  # a bad model directory, or no server at --url
         print(f"vadv2-eval: error: {exc}", file=sys.stderr)
         return 2
-    threshold = args.threshold
-    if threshold is None:
-        from vadv2.service.settings import Settings
+    from vadv2.service.settings import Settings
 
-        threshold = Settings.model_fields["confidence_threshold"].default
+    threshold, conflict_threshold = (
+        Settings.model_fields[name].default if value is None else value
+        for name, value in (
+            ("confidence_threshold", args.threshold),
+            ("conflict_threshold", args.conflict_threshold),
+        )
+    )
     deterministic = "deterministic" in policies or (args.gif and args.gif_policy == "deterministic")
     if deterministic and not args.baseline:
         print("vadv2-eval: error: the deterministic policy needs --baseline CHECKPOINT", file=sys.stderr)
@@ -110,7 +114,14 @@ def run(args) -> int:
             )
             return 2
     settings = LoopSettings(
-        args.duration, env_config, source, args.baseline, args.threads, args.plan_hz, args.consistency
+        args.duration,
+        env_config,
+        source,
+        args.baseline,
+        args.threads,
+        args.plan_hz,
+        args.consistency,
+        conflict_threshold,
     )
     base = SEED_BASE[args.split] if args.seed is None else args.seed
     seeds = [(scenes[i % len(scenes)], base + i) for i in range(args.episodes)]
@@ -157,6 +168,7 @@ def run(args) -> int:
         "duration_s": args.duration,
         "plan_hz": args.plan_hz,
         "consistency_weight": args.consistency,
+        "conflict_threshold": conflict_threshold,
         "planner": str(source),
         "baseline": args.baseline,
         "threshold": threshold,

@@ -95,6 +95,7 @@ class LoopSettings:
     threads: int
     plan_hz: int = 2
     consistency: float = 0.0  # the learned planner's consistency_weight (per metre); 0: off
+    conflict_threshold: float = 1.0  # vadv2-switch also falls back above this conflict mass; 1: never
 
 
 _PLANNERS: dict[tuple, object] = {}
@@ -179,13 +180,23 @@ def run_episode(
                 plan = local_plan(trajectory[None], np.ones(1, np.float32), policy, config.dt)
         if planner is not None and ego.scoring:
             start = time.perf_counter()
+            switching = policy == "vadv2-switch"
+            # Only vadv2-switch falls back: the others drive top-1 whatever the confidence says.
+            options = (
+                {}
+                if policy == "deterministic"
+                else {
+                    "conflict_threshold": settings.conflict_threshold if switching else 1.0,
+                    **_consistency(ego, settings.consistency),
+                }
+            )
             plan = planner.plan(
                 sensor_stack(frames, config.image_history, stride),
                 hw.ego_state(ego),
                 0,  # 0: follow_lane
-                threshold if policy == "vadv2-switch" else 0.0,
+                threshold if switching else 0.0,
                 policy == "vadv2-filter",
-                **_consistency(ego, settings.consistency) if policy != "deterministic" else {},
+                **options,
             )
             latency_ms = (time.perf_counter() - start) * 1000.0
             c = plan.confidence

@@ -42,7 +42,8 @@ class ServicePlanner:
 
         self.client = PlannerClient(url, timeout=30.0)
 
-    def plan(self, images, ego_state, navi, threshold: float, rule_filter: bool, **consistency) -> Plan:
+    def plan(self, images, ego_state, navi, threshold: float, rule_filter: bool, **options) -> Plan:
+        """options: conflict_threshold, previous_plan and consistency_weight, as the SDK takes them."""
         return self.client.plan_images(
             images,
             [float(v) for v in ego_state],
@@ -50,7 +51,7 @@ class ServicePlanner:
             top_k=TOP_K,
             confidence_threshold=threshold,
             rule_filter=rule_filter,
-            **consistency,
+            **options,
         )
 
 
@@ -72,6 +73,7 @@ class ModelDirPlanner:
         navi,
         threshold: float,
         rule_filter: bool,
+        conflict_threshold=None,
         previous_plan=None,
         consistency_weight=None,
     ) -> Plan:
@@ -85,6 +87,7 @@ class ModelDirPlanner:
             top_k=TOP_K,
             confidence_threshold=threshold,
             rule_filter=rule_filter,
+            conflict_threshold=conflict_threshold,
             consistency_weight=consistency_weight,
         )
         arrays = {"images": images, **({"previous_plan": previous_plan} if previous_plan is not None else {})}

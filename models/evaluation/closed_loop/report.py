@@ -78,6 +78,14 @@ SHADOW_COLUMNS = (
 )
 
 
+def switch_rule(report: dict) -> str:
+    """vadv2-switch's rule as run: the top-1 threshold, and the conflict threshold where it can act
+    (older reports have none)."""
+    rule = f"threshold {report['threshold']:g}"
+    conflict = report.get("conflict_threshold", 1.0)
+    return rule if conflict >= 1.0 else f"{rule}, conflict > {conflict:g}"
+
+
 def markdown(report: dict) -> str:
     def fmt(m, k, f):
         v = m[k]
@@ -99,7 +107,7 @@ def markdown(report: dict) -> str:
         "| --- | --- |" + " --- |" * len(ROWS),
     ]
     for name, m in pols.items():
-        label = f"{name} (threshold {report['threshold']:g})" if name == "vadv2-switch" else name
+        label = f"{name} ({switch_rule(report)})" if name == "vadv2-switch" else name
         lines.append(f"| {label} | {m['episodes']} | " + " | ".join(fmt(m, k, f) for k, _, f in ROWS) + " |")
     quality = report.get("switching_signal")
     if quality:
