@@ -111,6 +111,8 @@ def test_closed_loop_smoke_with_the_tiny_model(tiny_model_dir, tiny_baseline, tm
             "1.0",
             "--thresholds",
             "0.0",
+            "--conflict-threshold",
+            "0.5",
             "--env",
             "highway-2lane,merge",
             "--out",
@@ -146,6 +148,8 @@ def test_closed_loop_smoke_with_the_tiny_model(tiny_model_dir, tiny_baseline, tm
     assert all(e["duration_s"] <= 4.0 + 1e-6 for e in episodes)
     assert pols["oracle"]["collision_rate"] == 0.0 and pols["oracle"]["offroad_rate"] == 0.0
     assert out.with_suffix(".md").read_text().startswith("Planning at 2 Hz.")
+    assert report["conflict_threshold"] == 0.5
+    assert "| vadv2-switch (threshold 1, conflict > 0.5) |" in out.with_suffix(".md").read_text()
     assert report["plan_hz"] == 2 and 0.0 <= pols["vadv2"]["comfort"] <= 1.0
     top1_steps = sum(e["planning_steps"] for e in episodes if e["policy"] == "vadv2")
     assert report["switching_signal"]["steps"] == top1_steps > 0
