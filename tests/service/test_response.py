@@ -45,18 +45,22 @@ def straight(lateral_end: float) -> np.ndarray:
     return np.stack([10.0 * k, lateral_end * k / 6], -1).astype(np.float32)
 
 
-def test_conflict_mass_sums_the_likely_plans_that_meet_the_perceived_scene():
-    # One car standing 40 m ahead in our lane; lanes at y = 0 and y = 4.
-    perception = {
+def one_car_ahead(steps: int = 6) -> dict[str, np.ndarray]:
+    """The encoder's perception of one car standing 40 m ahead in our lane; lanes at y = 0 and y = 4."""
+    return {
         "agent_logits": np.array([4.0]),
         "agent_boxes": np.array([[40, 0, 5, 2, 1, 0]], np.float32),
-        "agent_motion": np.zeros((1, 1, 6, 2), np.float32),  # (Q, modes, T, 2)
+        "agent_motion": np.zeros((1, 1, steps, 2), np.float32),  # (Q, modes, T, 2)
         "agent_mode_logits": np.zeros((1, 1)),
         "map_logits": np.array([[3.0, -3.0], [3.0, -3.0]]),
         "map_points": np.stack(
             [np.stack([np.linspace(-20, MAP_AHEAD, 10), np.full(10, y)], -1) for y in (0.0, 4.0)]
         ),
     }
+
+
+def test_conflict_mass_sums_the_likely_plans_that_meet_the_perceived_scene():
+    perception = one_car_ahead()
     blocked, left, off = straight(0.0), straight(4.0), straight(-3.0)
     trajs = np.stack([blocked, left, off])  # (3, T, 2)
     probs = np.array([0.5, 0.3, 0.2], np.float32)
@@ -71,43 +75,43 @@ def test_conflict_mass_sums_the_likely_plans_that_meet_the_perceived_scene():
     assert conflict_mass(blocked_first, many, perception) == pytest.approx(0.5)
 
 
-def test_the_conflict_threshold_hands_over_where_the_likely_plans_meet_the_scene(tiny_model_dir):
-    """The decision of an image request, from the encoder's perception of one car ahead: the
-    conflict mass (0.7, the blocked and the off-road plan) against the conflict threshold."""
+@pytest.fixture
+def plan_one_car_ahead(tiny_model_dir):
+    """An image request answered from a fixed model output: the vocabulary is the blocked, the
+    left-lane and the off-road plan (p 0.5, 0.3, 0.2), the perception `one_car_ahead`."""
     info = load_manifest(tiny_model_dir)
     steps = info.manifest.config.num_waypoints
-    blocked, left, off = straight(0.0), straight(4.0), straight(-3.0)
-    info = replace(info, vocabulary=np.stack([blocked, left, off])[:, :steps])  # (3, T, 2)
+    info = replace(info, vocabulary=np.stack([straight(0.0), straight(4.0), straight(-3.0)])[:, :steps])
     row = {
         "probabilities": np.array([0.5, 0.3, 0.2], np.float32),
         "candidate_probabilities": np.zeros(0, np.float32),
-        "agent_logits": np.array([4.0]),
-        "agent_boxes": np.array([[40, 0, 5, 2, 1, 0]], np.float32),
-        "agent_motion": np.zeros((1, 1, steps, 2), np.float32),
-        "agent_mode_logits": np.zeros((1, 1)),
-        "map_logits": np.array([[3.0, -3.0], [3.0, -3.0]]),
-        "map_points": np.stack(
-            [np.stack([np.linspace(-20, MAP_AHEAD, 10), np.full(10, y)], -1) for y in (0.0, 4.0)]
-        ),
+        **one_car_ahead(steps),
     }
     images = np.zeros(info.spec.image_shape, np.uint8)
     settings = Settings(model_dir=tiny_model_dir)
 
-    def decide(**options):
+    def plan(**options):
         request = PlanRequest(navi=0, ego_state=[20, 0, 0, 0, 0], confidence_threshold=0.0, **options)
         job = decode(request, {"images": images}, info, settings, time.monotonic())
         return encode(job, row, info, time.monotonic())
 
-    default = decide()
-    assert default.confidence.conflict == pytest.approx(0.7)
-    assert (default.decision.use, default.decision.conflict_threshold) == (
-        "learned",
-        1.0,
-    )  # never, unless set
-    below = decide(conflict_threshold=0.6)
-    assert (
-        below.decision.use == "fallback"
-        and "conflict mass 0.7000 > conflict threshold 0.6000" in below.decision.reason
-    )
+    return plan
+
+
+def test_the_conflict_threshold_hands_over_where_the_likely_plans_meet_the_scene(plan_one_car_ahead):
+    default = plan_one_car_ahead()
+    assert default.confidence.conflict == pytest.approx(0.7)  # the blocked and the off-road plan
+    # The server's default never falls back on the conflict mass.
+    assert (default.decision.use, default.decision.conflict_threshold) == ("learned", 1.0)
+    below = plan_one_car_ahead(conflict_threshold=0.6)
+    assert below.decision.use == "fallback"
+    assert "conflict mass 0.7000 > conflict threshold 0.6000" in below.decision.reason
     assert below.trajectories[0].index == 0  # the ranking is the model's either way
-    assert decide(conflict_threshold=0.7).decision.use == "learned"  # at the threshold it still drives
+    assert plan_one_car_ahead(conflict_threshold=0.7).decision.use == "learned"  # at the threshold it drives
+
+
+def test_the_rule_filter_ranks_the_clear_plan_first_and_keeps_the_models_confidence(plan_one_car_ahead):
+    filtered = plan_one_car_ahead(rule_filter=True, top_k=3)
+    assert filtered.rule_filter.model_dump() == {"dropped": 2, "kept": 1, "all_conflicting": False}
+    assert [t.index for t in filtered.trajectories] == [1]  # only the left-lane plan is clear
+    assert filtered.confidence == plan_one_car_ahead().confidence
