@@ -206,8 +206,9 @@ class Confidence(BaseModel):
     conflict: float | None = Field(
         default=None,
         description="probability mass of the 256 most probable trajectories that conflict with the scene "
-        "encoder's own predicted agents or lanes (0 clear, 1 every likely plan conflicts); image requests "
-        "only, null for scene-token requests",
+        "encoder's own predicted agents or lanes (0 clear, 1 every likely plan conflicts), over the "
+        "distribution the ranking follows (with consistency_weight, p * exp(-weight * d) normalised); "
+        "image requests only, null for scene-token requests",
     )
 
 

@@ -61,7 +61,7 @@ def encode(job: PlanJob, row: dict[str, np.ndarray], info: ModelInfo, started: f
     vocab_probs, cand_probs = row["probabilities"], row["candidate_probabilities"]
     probs = np.concatenate([vocab_probs, cand_probs]) if len(cand_probs) else vocab_probs  # (N + K,)
     n = len(vocab_probs)
-    ranked_probs, report = probs, None
+    ranked_probs, driven, report = probs, probs, None
     consistent = job.previous_plan is not None and job.consistency_weight > 0
     perceived = "agent_logits" in row  # an image request: the encoder's predictions are in the row
     if consistent or job.rule_filter or perceived:
@@ -69,6 +69,10 @@ def encode(job: PlanJob, row: dict[str, np.ndarray], info: ModelInfo, started: f
     if consistent:
         distance = plan_distance(everything, info.dt, job.previous_plan)  # (N + K,)
         ranked_probs = consistent_ranking(probs, distance, job.consistency_weight)
+        # The distribution the ranking follows, p * exp(-w d) normalised: the conflict mass is
+        # about the plans the car is about to drive, which the weight pulls towards the last one.
+        driven = np.exp(ranked_probs - ranked_probs.max())
+        driven /= driven.sum()
     if job.rule_filter:
         conflict = perceived_conflicts(everything, row, reach=MAP_AHEAD)  # (N + K,)
         kept = int((~conflict).sum())
@@ -77,7 +81,7 @@ def encode(job: PlanJob, row: dict[str, np.ndarray], info: ModelInfo, started: f
             # Conflicting entries rank below every real one.
             ranked_probs = np.where(conflict, -np.inf, ranked_probs)
     conflict_signal = (
-        conflict_mass(probs, everything, row, conflict if job.rule_filter else None) if perceived else None
+        conflict_mass(driven, everything, row, conflict if job.rule_filter else None) if perceived else None
     )
     k = min(job.top_k, report["kept"] if report is not None and report["kept"] else len(probs))
     top = np.argpartition(-ranked_probs, k - 1)[:k]
@@ -98,7 +102,8 @@ def encode(job: PlanJob, row: dict[str, np.ndarray], info: ModelInfo, started: f
                 ],
             }
         )
-    # Confidence is the model's, over the unfiltered distribution (the paper's switching signal).
+    # Top-1, margin and entropy are the model's, over the unfiltered distribution (the paper's
+    # switching signal); the conflict mass is over the distribution the ranking follows.
     conf = confidence_of(probs, conflict_signal)
     learned = conf.top1 >= job.threshold
     reason = f"top-1 probability {conf.top1:.4f} {'>=' if learned else '<'} threshold {job.threshold:.4f}"

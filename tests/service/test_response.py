@@ -90,9 +90,10 @@ def plan_one_car_ahead(tiny_model_dir):
     images = np.zeros(info.spec.image_shape, np.uint8)
     settings = Settings(model_dir=tiny_model_dir)
 
-    def plan(**options):
+    def plan(previous_plan=None, **options):
         request = PlanRequest(navi=0, ego_state=[20, 0, 0, 0, 0], confidence_threshold=0.0, **options)
-        job = decode(request, {"images": images}, info, settings, time.monotonic())
+        arrays = {"images": images, **({} if previous_plan is None else {"previous_plan": previous_plan})}
+        job = decode(request, arrays, info, settings, time.monotonic())
         return encode(job, row, info, time.monotonic())
 
     return plan
@@ -115,3 +116,19 @@ def test_the_rule_filter_ranks_the_clear_plan_first_and_keeps_the_models_confide
     assert filtered.rule_filter.model_dump() == {"dropped": 2, "kept": 1, "all_conflicting": False}
     assert [t.index for t in filtered.trajectories] == [1]  # only the left-lane plan is clear
     assert filtered.confidence == plan_one_car_ahead().confidence
+
+
+def test_with_consistency_the_conflict_mass_is_over_the_plans_the_ranking_follows(plan_one_car_ahead):
+    """Held to the clear left-lane plan, the car drives it: the likely plans it is about to follow
+    no longer conflict, though the model's own probabilities (top-1 0.5, blocked) are unchanged."""
+    left = straight(4.0)
+    held = np.column_stack([(np.arange(len(left)) + 1) * 0.5, left]).astype(np.float32)  # (T, 3) t, x, y
+    free = plan_one_car_ahead(previous_plan=held, consistency_weight=5.0)
+    assert free.trajectories[0].index == 1
+    assert free.confidence.top1 == pytest.approx(0.5)
+    assert (
+        free.confidence.conflict < 0.01
+    )  # p * exp(-5 d): the blocked and off-road plans are 4 m and 7 m away
+    assert plan_one_car_ahead(
+        previous_plan=held, consistency_weight=5.0, conflict_threshold=0.1
+    ).decision.use == ("learned")
