@@ -69,10 +69,11 @@ def encode(job: PlanJob, row: dict[str, np.ndarray], info: ModelInfo, started: f
     if consistent:
         distance = plan_distance(everything, info.dt, job.previous_plan)  # (N + K,)
         ranked_probs = consistent_ranking(probs, distance, job.consistency_weight)
-        # The distribution the ranking follows, p * exp(-w d) normalised: the conflict mass is
-        # about the plans the car is about to drive, which the weight pulls towards the last one.
-        driven = np.exp(ranked_probs - ranked_probs.max())
-        driven /= driven.sum()
+        if perceived:
+            # The distribution the ranking follows, p * exp(-w d) normalised: the conflict mass is
+            # about the plans the car is about to drive, which the weight pulls towards the last one.
+            driven = np.exp(ranked_probs - ranked_probs.max())
+            driven /= driven.sum()
     if job.rule_filter:
         conflict = perceived_conflicts(everything, row, reach=MAP_AHEAD)  # (N + K,)
         kept = int((~conflict).sum())

@@ -10,7 +10,7 @@ from pathlib import Path
 from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from vadv2.contract.manifest import DEFAULT_CONFIDENCE_THRESHOLD, DEFAULT_CONFLICT_THRESHOLD
+from vadv2.contract.manifest import DEFAULT_CONFIDENCE_THRESHOLD
 
 VERSION_POLICY = r"^(all|latest:[1-9][0-9]{0,3}|specific:[0-9]{1,9}(,[0-9]{1,9})*)$"
 
@@ -101,8 +101,9 @@ class Settings(BaseSettings):
         le=1,
         description="top-1 probability below which the decision is fallback",
     )
+    # Off by default: the level that helps belongs to a model and is chosen with it on val seeds.
     conflict_threshold: float = Field(
-        DEFAULT_CONFLICT_THRESHOLD,
+        1.0,
         ge=0,
         le=1,
         description="conflict mass (image requests) above which the decision is fallback; 1: never",

@@ -121,7 +121,6 @@ FileKey = Literal[
 # fewest collisions within a 20 % fallback budget gives 0.2 (15 % fallback): the confidence is
 # worth most where the scene is unlike the training data.
 DEFAULT_CONFIDENCE_THRESHOLD = 0.2
-DEFAULT_CONFLICT_THRESHOLD = 1.0
 NEAR_TIE = 0.95
 # The quantised planner variants, fastest first: `auto` serves the first that passed its gate.
 QUANTISED_VARIANTS = ("int8", "int8_rerank")
