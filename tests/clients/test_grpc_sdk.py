@@ -43,7 +43,7 @@ def test_grpc_errors_are_the_sdks_and_deadlines_are_the_calls(live_server):
             client.plan({"map": s["map"]}, EGO)
         assert exc.value.field == "scene"
     with (
-        GrpcPlannerClient(live_server.grpc_url, timeout=0.001) as client,
+        GrpcPlannerClient(live_server.grpc_url, timeout=1e-4) as client,  # shorter than a round trip
         pytest.raises(DeadlineExceededError),
     ):
         client.plan(s, EGO)

@@ -163,8 +163,10 @@ def test_overload_is_resource_exhausted_with_retry_after_and_deadlines_exceeded(
             assert codes <= {grpc.StatusCode.OK, grpc.StatusCode.RESOURCE_EXHAUSTED}
             trailing = dict(next(m for c, m in results if c == grpc.StatusCode.RESOURCE_EXHAUSTED))
             assert int(trailing["retry-after"]) >= 1 and trailing["vadv2-error-type"] == "overloaded"
+            # 0.1 ms is shorter than any round trip through the server (a thread hop to
+            # onnxruntime and back alone takes longer); 1 ms was met on a fast CPU.
             with pytest.raises(grpc.RpcError) as exc:
-                infer(req, timeout=0.001)
+                infer(req, timeout=1e-4)
             assert exc.value.code() == grpc.StatusCode.DEADLINE_EXCEEDED
             assert infer(req).model_name == "vadv2"
     finally:
@@ -203,7 +205,10 @@ def test_sigterm_drains_calls_in_flight_and_refuses_new_ones(tiny_model_dir):
                 c.is_server_live(client_timeout=5)
                 time.sleep(0.01)
             except InferenceServerException as exc:
-                refused = exc.status()
+                # A probe that reached the server just as it stopped is cancelled, not refused:
+                # the next one comes during the drain.
+                if exc.status() != "StatusCode.CANCELLED":
+                    refused = exc.status()
     for t in threads:
         t.join(120)
     assert server.proc.wait(30) == 0
