@@ -53,7 +53,9 @@ def test_signal_quality_marks_the_steps_within_3_s_of_an_incident():
         [[t, 0.8 if t < 9 else 0.15, 0.4, 0.3] for t in (8.0, 9.0, 10.0, 11.5)], offroad=[12.0]
     )
     clean = episode([[t, 0.05 if t == 3.0 else 0.7, 0.3, 0.3] for t in np.arange(1.5, 10, 0.5).tolist()])
-    q = scoring.signal_quality([crashed, wandered, clean], threshold=0.2)
+    # A crash before the first plan (vehicles spawned on the ego) has no step to score.
+    spawned = episode([], crash=0.0)
+    q = scoring.signal_quality([crashed, wandered, spawned, clean], threshold=0.2)
     assert q["steps"] == 5 + 4 + 17 and q["steps_before_incident"] == 4 + 3  # 1.5 s is 3.5 s before
     assert q["top1"]["auroc"] > 0.9
     assert q["margin"]["auroc"] < q["top1"]["auroc"]  # the margin here says nothing

@@ -98,6 +98,8 @@ def signal_quality(episodes: list[dict], threshold: float, horizon: float = WARN
     that catches 80 % of the steps before an incident)."""
     steps, positive, clean = [], [], []
     for e in episodes:
+        if not e["signals"]:  # it ended before the first plan: a crash during the warm-up, say
+            continue
         rows = np.asarray(e["signals"], np.float64).reshape(len(e["signals"]), -1)  # (steps, [t, top1, ...])
         # Reports written before the conflict column have 4.
         rows = np.pad(rows, ((0, 0), (0, SIGNAL_COLUMNS - rows.shape[1])), constant_values=np.nan)
