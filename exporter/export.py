@@ -32,6 +32,7 @@ from vadv2.contract.manifest import (
     Manifest,
     Parity,
     SourceCheckpoint,
+    Switching,
     planner_key,
     sha256_file,
 )
@@ -120,10 +121,14 @@ def export(
     data: Path | None,
     samples: int,
     force: bool = False,
-    threshold: float = DEFAULT_CONFIDENCE_THRESHOLD,
+    switching: Switching | None = None,
 ) -> Path:
     """Writes OUT/NAME/VERSION. With `int8`, the quantised planner is measured against PyTorch and
-    written only if it passes the parity gate (or with `force`); its figures are recorded either way."""
+    written only if it passes the parity gate (or with `force`); its figures are recorded either way.
+    `switching` is the model's rule, recorded for the service; parity counts flipped decisions at
+    its confidence threshold (default: the old global rule, 0.2 and no conflict switching)."""
+    switching = switching or Switching()
+    threshold = switching.confidence_threshold
     model, provenance = load_checkpoint(checkpoint)
     model = model.float().eval()
     root = out / name
@@ -164,7 +169,9 @@ def export(
             dst = files[key].replace(".onnx", ".opt.onnx")
             optimize_offline(target / files[key], target / dst)
             files[f"{key}_optimized"] = dst
-    _write_manifest(model, target, name, version, checkpoint, provenance, files, Parity(**measured))
+    _write_manifest(
+        model, target, name, version, checkpoint, provenance, files, Parity(**measured), switching
+    )
     return target
 
 
@@ -249,6 +256,7 @@ def _write_manifest(
     provenance: dict,
     files: dict[str, str],
     parity: Parity,
+    switching: Switching,
 ) -> None:
     import onnx
     import onnxruntime
@@ -277,6 +285,7 @@ def _write_manifest(
             "numpy": np.__version__,
         },
         parity=parity,
+        switching=switching,
     ).write(target)
 
 
@@ -323,7 +332,15 @@ def main(argv: list[str] | None = None) -> int:
         "--threshold",
         type=probability,
         default=DEFAULT_CONFIDENCE_THRESHOLD,
-        help=f"switching threshold at which parity counts flipped decisions (default {DEFAULT_CONFIDENCE_THRESHOLD})",
+        help="the model's switching threshold: the top-1 probability below which the service falls back "
+        f"by default, and where parity counts flipped decisions (default {DEFAULT_CONFIDENCE_THRESHOLD})",
+    )
+    parser.add_argument(
+        "--conflict-threshold",
+        type=probability,
+        default=1.0,
+        help="the model's conflict threshold: the conflict mass above which the service falls back by "
+        "default on image requests (default 1: never)",
     )
     parser.add_argument(
         "--optimize",
@@ -354,7 +371,7 @@ def main(argv: list[str] | None = None) -> int:
             Path(args.data) if args.data else None,
             args.parity_samples,
             args.force,
-            args.threshold,
+            Switching(confidence_threshold=args.threshold, conflict_threshold=args.conflict_threshold),
         )
     except (CheckpointError, ParityError, OSError, ValueError) as exc:  # OSError: --out is a file, ...
         print(f"vadv2-export: error: {exc}", file=sys.stderr)  # noqa: T201

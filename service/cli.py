@@ -154,11 +154,13 @@ def main(argv: list[str] | None = None) -> int:
         # default=None: a flag that is not given leaves the setting to VADV2_<NAME> or its default,
         # so the help states the setting's default itself.
         default = info.get_default(call_default_factory=True)
+        # A setting whose None default means something says what in its description.
+        shown = "" if default is None and "(default: " in info.description else f"default {default}; "
         parser.add_argument(
             f"--{name.replace('_', '-')}",
             dest=name,
             default=None,
-            help=f"{info.description} (default {default}; env VADV2_{name.upper()})",
+            help=f"{info.description} ({shown}env VADV2_{name.upper()})",
         )
     args = parser.parse_args(argv)
     try:

@@ -14,6 +14,7 @@ import numpy as np
 
 from vadv2.contract.consistency import MAX_PREVIOUS_POINTS
 from vadv2.contract.features import InputError
+from vadv2.contract.manifest import Switching
 
 from .engine import Engine, ModelInfo
 from .protocol import (
@@ -184,6 +185,16 @@ def parse_navi(info: ModelInfo, value: Any) -> np.ndarray:
     return info.spec.navi(value)
 
 
+def switching(own: Switching, settings: Settings) -> Switching:
+    """The rule a model's plans are decided by where a request sets none: the server's settings
+    where they are given, else the model's own (`own`: chosen with it, recorded in its manifest)."""
+    given = {
+        "confidence_threshold": settings.confidence_threshold,
+        "conflict_threshold": settings.conflict_threshold,
+    }
+    return own.model_copy(update={k: v for k, v in given.items() if v is not None})  # Settings checked them
+
+
 def decode(
     req: PlanOptions, arrays: dict[str, np.ndarray], info: ModelInfo, settings: Settings, arrival: float
 ) -> PlanJob:
@@ -192,10 +203,12 @@ def decode(
     start = time.perf_counter()
     if req.top_k > settings.max_top_k:
         raise InputError("top_k", f"must be between 1 and {settings.max_top_k}")
-    threshold = (
-        settings.confidence_threshold if req.confidence_threshold is None else req.confidence_threshold
-    )
-    if not settings.threshold_min <= threshold <= settings.threshold_max:
+    rule = switching(info.manifest.switching, settings)
+    threshold = rule.confidence_threshold if req.confidence_threshold is None else req.confidence_threshold
+    if (
+        req.confidence_threshold is not None
+        and not settings.threshold_min <= threshold <= settings.threshold_max
+    ):
         raise InputError(
             "confidence_threshold",
             f"must lie within the server's range [{settings.threshold_min}, {settings.threshold_max}]",
@@ -268,7 +281,7 @@ def decode(
         decode_ms=(time.perf_counter() - start) * 1000.0,
         previous_plan=previous,
         consistency_weight=req.consistency_weight or 0.0,
-        conflict_threshold=(settings.conflict_threshold if conflict_threshold is None else conflict_threshold)
+        conflict_threshold=(rule.conflict_threshold if conflict_threshold is None else conflict_threshold)
         if has_images
         else None,
     )

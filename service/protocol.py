@@ -17,7 +17,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Discriminator, Field, Strict, Tag
 
-from vadv2.contract.manifest import Parity, TensorSpec
+from vadv2.contract.manifest import Parity, Switching, TensorSpec
 
 # Limits that are part of the contract: the server refuses beyond them, the schema says so.
 MAX_TOKENS_PER_GROUP = 1024
@@ -318,6 +318,10 @@ class ModelSummary(BaseModel):
     )
     vocabulary: list | None = Field(None, description="(N, T, 2) trajectories, with ?vocabulary=true")
     versions: list[VersionSummary] = Field(description="every served version of this model")
+    switching: Switching = Field(
+        description="the rule this version's plans are decided by where a request sets none: the "
+        "server's settings where given, else the model's own (its manifest's)"
+    )
 
 
 class VersionSummary(BaseModel):

@@ -14,6 +14,7 @@ from vadv2.contract.features import InputError
 
 from .decoding import SAFETENSORS, decode_plan_body
 from .errors import ServiceError, error_response
+from .pipeline import switching
 from .protocol import GroupSpec, Health, ModelSummary, PlanResponse, VersionSummary
 from .state import StateDep
 
@@ -118,6 +119,7 @@ async def model(
         parity=m.parity,
         vocabulary=info.vocabulary.tolist() if vocabulary else None,
         versions=versions,
+        switching=switching(m.switching, st.settings),
     )
 
 

@@ -10,8 +10,6 @@ from pathlib import Path
 from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from vadv2.contract.manifest import DEFAULT_CONFIDENCE_THRESHOLD
-
 VERSION_POLICY = r"^(all|latest:[1-9][0-9]{0,3}|specific:[0-9]{1,9}(,[0-9]{1,9})*)$"
 
 
@@ -95,18 +93,20 @@ class Settings(BaseSettings):
     deadline_ms: float = Field(
         2000.0, gt=0, le=600_000, description="default per-request deadline (504 when exceeded)"
     )
-    confidence_threshold: float = Field(
-        DEFAULT_CONFIDENCE_THRESHOLD,
+    # None: the served model's own rule (its manifest's `switching`), chosen with it on val seeds;
+    # a value here overrides it for every model the server holds.
+    confidence_threshold: float | None = Field(
+        None,
         ge=0,
         le=1,
-        description="top-1 probability below which the decision is fallback",
+        description="top-1 probability below which the decision is fallback (default: the model's)",
     )
-    # Off by default: the level that helps belongs to a model and is chosen with it on val seeds.
-    conflict_threshold: float = Field(
-        1.0,
+    conflict_threshold: float | None = Field(
+        None,
         ge=0,
         le=1,
-        description="conflict mass (image requests) above which the decision is fallback; 1: never",
+        description="conflict mass (image requests) above which the decision is fallback; 1: never "
+        "(default: the model's)",
     )
     threshold_min: float = Field(0.0, ge=0, le=1, description="lowest threshold a request may ask for")
     threshold_max: float = Field(0.5, ge=0, le=1, description="highest threshold a request may ask for")
@@ -156,7 +156,9 @@ class Settings(BaseSettings):
 
     @model_validator(mode="after")
     def _check(self) -> Settings:
-        if not self.threshold_min <= self.confidence_threshold <= self.threshold_max:
+        if self.confidence_threshold is not None and not (
+            self.threshold_min <= self.confidence_threshold <= self.threshold_max
+        ):
             raise ValueError(
                 f"confidence_threshold={self.confidence_threshold} must lie within [threshold_min, threshold_max] = "
                 f"[{self.threshold_min}, {self.threshold_max}]"

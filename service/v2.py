@@ -26,7 +26,7 @@ from vadv2.contract.features import InputError
 
 from .decoding import parse_json, validation_error
 from .errors import ServiceError, documented
-from .pipeline import PlanJob, parse_array, parse_navi, parse_scene_group
+from .pipeline import PlanJob, parse_array, parse_navi, parse_scene_group, switching
 from .protocol import (
     MAX_COORD_M,
     MAX_INPUT_ABS,
@@ -347,6 +347,7 @@ def plan_jobs(
     for name, arr in tensors.items():
         if len(arr) != b:
             raise InputError(name, f"every input needs the same batch size {b} on its first dimension")
+    rule = switching(info.manifest.switching, settings)
     jobs = []
     for i in range(b):
         scene = {
@@ -368,7 +369,7 @@ def plan_jobs(
                 scene=scene,
                 images=None,
                 top_k=1,
-                threshold=settings.confidence_threshold,
+                threshold=rule.confidence_threshold,
                 return_distribution=False,
                 rule_filter=False,
                 arrival=arrival,

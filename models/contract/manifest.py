@@ -112,14 +112,10 @@ FileKey = Literal[
 # validation scenes): the trajectory it ranks first keeps >= 0.95x fp32's top-1 probability in
 # >= 99.5 % of scenes (a swap inside a near-tie is allowed), |delta top-1 probability| p99 <= 0.01,
 # and at most 0.5 % of learned/fallback decisions flip at the switching threshold.
-# The switching threshold the service defaults to and the gate counts flips at. Chosen for the
-# round-5 model on closed-loop validation seeds only, after calibration (models/default/
-# closed-loop-val.md and closed-loop-val-dense.md): on the 56 val episodes of the seven scene
-# families only 0.14 collided (once; 0.08-0.2 hand 1.4-10.6 % of steps to the fallback), so they
-# barely separate thresholds; on 28 val episodes of traffic denser than any in training (density
-# 2.5) switching collided in 7 / 5 / 4 / 3 / 2 of them at 0.08 / 0.11 / 0.14 / 0.17 / 0.2. Pooled,
-# fewest collisions within a 20 % fallback budget gives 0.2 (15 % fallback): the confidence is
-# worth most where the scene is unlike the training data.
+# The switching threshold of an export that names none (`vadv2-export --threshold`). It was chosen
+# for the round-5 model on closed-loop validation seeds after calibration: on 28 val episodes of
+# traffic denser than any in training (density 2.5) switching collided in 7 / 5 / 4 / 3 / 2 of them
+# at 0.08 / 0.11 / 0.14 / 0.17 / 0.2, and fewest collisions within a 20 % fallback budget gives 0.2.
 DEFAULT_CONFIDENCE_THRESHOLD = 0.2
 NEAR_TIE = 0.95
 # The quantised planner variants, fastest first: `auto` serves the first that passed its gate.
@@ -136,6 +132,19 @@ GATE = {
     "delta_top1_probability_p99": ("<=", 0.01),
     "decision_flips": ("<=", 0.005),
 }
+
+
+class Switching(_Strict):
+    """When the service hands a plan to the fallback planner unless the server or the request says
+    otherwise. A rule belongs to a model: confidences move with every model and temperature, so it
+    is chosen with the model on closed-loop val seeds and exported with it."""
+
+    confidence_threshold: float = Field(
+        DEFAULT_CONFIDENCE_THRESHOLD, ge=0, le=1, description="top-1 probability below which it falls back"
+    )
+    conflict_threshold: float = Field(
+        1.0, ge=0, le=1, description="conflict mass (image requests) above which it falls back; 1: never"
+    )
 
 
 class PlannerParity(_Strict):
@@ -199,6 +208,7 @@ class Manifest(_Strict):
     opset: int
     versions: dict[str, str]
     parity: Parity
+    switching: Switching = Switching()  # an export from before the rule was recorded: the old default
 
     def variant_problem(self, variant: str) -> str | None:
         """Why the planner `variant` may not be served from this export (None: it may)."""

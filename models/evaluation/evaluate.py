@@ -276,12 +276,14 @@ def main(argv: list[str] | None = None) -> int:
         "service prefers trajectories close to it (default 0: every plan chosen afresh)",
     )
     cl.add_argument(
-        "--threshold", type=probability, help="confidence threshold of vadv2-switch (default: the service's)"
+        "--threshold",
+        type=probability,
+        help="confidence threshold of vadv2-switch (default: the served model's rule)",
     )
     cl.add_argument(
         "--conflict-threshold",
         type=probability,
-        help="vadv2-switch also falls back where the conflict mass exceeds this (default: the service's)",
+        help="vadv2-switch also falls back where the conflict mass exceeds this (default: the served model's rule)",
     )
     cl.add_argument(
         "--thresholds",

@@ -156,11 +156,25 @@ def test_int8_is_written_only_where_it_passes_the_gate(tiny_checkpoint, tiny_dat
 
     assert (
         export(
-            [str(tiny_checkpoint), "--out", str(tmp_path), "--data", str(tiny_data), "--parity-samples", "32"]
+            [
+                *[
+                    str(tiny_checkpoint),
+                    "--out",
+                    str(tmp_path),
+                    "--data",
+                    str(tiny_data),
+                    "--parity-samples",
+                    "32",
+                ],
+                *["--threshold", "0.05", "--conflict-threshold", "0.1"],
+            ]
         )
         == 0
     )
     manifest = Manifest.load(tmp_path / "vadv2" / "1")
+    # The model's switching rule, for the service; parity counts flipped decisions at it.
+    assert (manifest.switching.confidence_threshold, manifest.switching.conflict_threshold) == (0.05, 0.1)
+    assert manifest.parity.planner_fp32.threshold == 0.05
     passed = {}
     for variant in ("int8", "int8_rerank"):
         figures = getattr(manifest.parity, f"planner_{variant}")

@@ -8,6 +8,7 @@ import base64
 import io
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -16,7 +17,7 @@ from vadv2_client.codec import to_base64, write_safetensors
 
 from vadv2.contract.config import tiny_config
 from vadv2.contract.features import FeatureSpec, InputError
-from vadv2.contract.manifest import Manifest
+from vadv2.contract.manifest import Manifest, Switching
 from vadv2.service.decoding import SAFETENSORS, decode_plan_body
 from vadv2.service.engine import ModelInfo
 from vadv2.service.lineup import Lineup
@@ -253,6 +254,34 @@ def test_decode_image_frames(info, settings):
     job = decode(req, {}, info, settings, 0.0)
     assert job.scene is None and job.images.dtype == np.uint8
     np.testing.assert_array_equal(job.images, frames)  # oldest first, lossless
+
+
+def test_the_models_own_switching_rule_decides_unless_the_server_or_the_request_sets_one(info, settings):
+    # A rule outside the range requests may ask for (threshold_max 0.5) is still the model's to set.
+    own = Switching(confidence_threshold=0.6, conflict_threshold=0.1)
+    manifest = Manifest.model_construct(
+        name="tiny", version="8", checksum="c0ffee", config=CONFIG, switching=own
+    )
+    info8 = replace(info, manifest=manifest)
+    unset = Settings(model_dir=settings.model_dir)
+    frames = [png(f) for f in np.zeros((2, 32, 64), np.uint8)]
+    image_req = ImagePlanRequest.model_validate({"navi": 0, "ego_state": EGO, "images": frames})
+
+    job = decode(image_req, {}, info8, unset, 0.0)
+    assert (job.threshold, job.conflict_threshold) == (0.6, 0.1)
+    assert scene_job(info8, unset).conflict_threshold is None  # no conflict mass without images
+    assert scene_job(info8, settings).threshold == 0.15  # the server's setting wins over the model's
+    server = Settings(model_dir=settings.model_dir, conflict_threshold=0.3)
+    assert decode(image_req, {}, info8, server, 0.0).conflict_threshold == 0.3
+    assert scene_job(info8, unset, confidence_threshold=0.25).threshold == 0.25  # and the request's over both
+    with pytest.raises(InputError) as exc:
+        scene_job(info8, unset, confidence_threshold=0.6)
+    assert exc.value.field == "confidence_threshold"
+    # An export from before the rule was recorded keeps the old global default.
+    assert (
+        scene_job(info, unset).threshold == 0.2
+        and decode(image_req, {}, info, unset, 0.0).conflict_threshold == 1.0
+    )
 
 
 @pytest.mark.parametrize(

@@ -101,9 +101,9 @@ def test_serve_help_shows_the_defaults(capsys):
     assert exit_.value.code == 0
     text = " ".join(capsys.readouterr().out.split())  # argparse wraps the lines
     assert "--port PORT TCP port (default 8000; env VADV2_PORT)" in text
-    assert "(default 0.2; env VADV2_CONFIDENCE_THRESHOLD)" in text
+    assert "(default: the model's) (env VADV2_CONFIDENCE_THRESHOLD)" in text
     assert "(default json; env VADV2_LOG_FORMAT)" in text
-    assert text.count("(default ") == len(Settings.model_fields)
+    assert text.count("(default ") + text.count("(default: ") == len(Settings.model_fields)
 
 
 @pytest.mark.skipif(

@@ -141,7 +141,9 @@ def test_rule_filter_ranks_only_trajectories_clear_of_the_predicted_scene(live_s
     likely = np.argsort(-probs, kind="stable")[:256]
     mass = plain["confidence"]["conflict"]
     assert mass == pytest.approx(float(probs[likely][conflict[likely]].sum()), abs=1e-6)
-    assert plain["decision"]["conflict_threshold"] == 1.0  # the server's default: never falls back on it
+    # The tiny export names no rule, so it has the old global one; GET /model says which rule applies.
+    assert info["switching"] == {"confidence_threshold": 0.2, "conflict_threshold": 1.0}
+    assert plain["decision"]["conflict_threshold"] == 1.0 and plain["decision"]["threshold"] == 0.2
     asked = post(live_server, {**body, "conflict_threshold": 0.25}).json()
     assert asked["decision"]["conflict_threshold"] == 0.25 and asked["confidence"] == plain["confidence"]
 

@@ -15,6 +15,7 @@ from pathlib import Path
 from vadv2_client.errors import PlannerError
 
 from vadv2.contract.config import VADv2Config
+from vadv2.contract.manifest import Switching
 from vadv2.models.data.highway import LOOP_KEYS, UNSUPPORTED_ENVS, make_env
 
 from .episode import POLICIES, SEED_BASE, LoopSettings, PlannerSource, episode_job, run_episode
@@ -62,18 +63,13 @@ def run(args) -> int:
         print(f"vadv2-eval: error: --gif-episode must be below --episodes ({args.episodes})", file=sys.stderr)
         return 2
     try:
-        config = _model_config(args)
+        config, rule = _model_config(args)
     except (ValueError, OSError) as exc:  # a bad model directory, or no server at --url
         print(f"vadv2-eval: error: {exc}", file=sys.stderr)
         return 2
-    from vadv2.service.settings import Settings
-
-    threshold, conflict_threshold = (
-        Settings.model_fields[name].default if value is None else value
-        for name, value in (
-            ("confidence_threshold", args.threshold),
-            ("conflict_threshold", args.conflict_threshold),
-        )
+    threshold = rule.confidence_threshold if args.threshold is None else args.threshold
+    conflict_threshold = (
+        rule.conflict_threshold if args.conflict_threshold is None else args.conflict_threshold
     )
     deterministic = "deterministic" in policies or (args.gif and args.gif_policy == "deterministic")
     if deterministic and not args.baseline:
@@ -212,23 +208,29 @@ def settings_for_gif(settings: LoopSettings) -> LoopSettings:
     return replace(settings, env_config={**settings.env_config, **GIF_VIEW})
 
 
-def _model_config(args) -> VADv2Config:
-    """The sensor layout the planner expects, from the model it will call."""
+def _model_config(args) -> tuple[VADv2Config, Switching]:
+    """The sensor layout the planner expects and the switching rule it is served with, from the
+    model it will call."""
     if args.url:
         from vadv2_client import PlannerClient
 
         try:
             with PlannerClient(args.url) as client:
-                return VADv2Config.from_dict(client.model_info()["config"])
+                info = client.model_info()
+            return VADv2Config.from_dict(info["config"]), Switching(**info["switching"])
         except Exception as exc:  # the network boundary: refused, timed out, not a vadv2-serve
             raise ValueError(f"{args.url}: {exc}") from None
     from vadv2.contract.manifest import Manifest, ManifestError
-    from vadv2.service.settings import default_model_dir
+    from vadv2.service.pipeline import switching
+    from vadv2.service.settings import Settings, default_model_dir
 
+    model_dir = Path(args.model_dir or default_model_dir())
     try:
-        return Manifest.load(Path(args.model_dir or default_model_dir()), verify=False).config
+        manifest = Manifest.load(model_dir, verify=False)
     except ManifestError as exc:
         raise ValueError(str(exc)) from None
+    # The in-process service reads the same VADV2_* settings as a server would.
+    return manifest.config, switching(manifest.switching, Settings(model_dir=model_dir))
 
 
 def _shadow_summary(url: str) -> dict | None:
