@@ -1,6 +1,6 @@
 """Swap benchmark: does moving traffic between model versions drop or stall requests?
 
-    python clients/benchmarks/swap.py --candidate runs/swap-candidates/vadv2/8 [--duration 60]
+    python clients/benchmarks/swap.py --candidate runs/swap-candidates/vadv2/9 [--duration 60]
 
 Builds a repository in a temporary folder with the shipped version (--model-dir) and serves it
 with vadv2-serve --model-control-mode explicit and the default version policy (latest:1). A closed
