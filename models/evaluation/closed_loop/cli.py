@@ -151,6 +151,11 @@ def run(args) -> int:
     except (ValueError, OSError, PlannerError) as exc:
         print(f"vadv2-eval: error: {exc}", file=sys.stderr)
         return 2
+    # Per-episode records are large: beside the summary, for analysis, not for the model folder.
+    # Written before anything is scored, so that a run of an hour is never lost to the scoring.
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".episodes.json").write_text(json.dumps(results) + "\n")
     reference = {(e["scene"], e["seed"]): e["progress_m"] for e in results if e["policy"] == "expert"}
     by_run: dict[tuple[str, float], list[dict]] = {}
     for e in results:
@@ -187,11 +192,7 @@ def run(args) -> int:
         scene, seed = seeds[args.gif_episode]
         run_episode(args.gif_policy, threshold, scene, seed, settings_for_gif(settings), config, recorder)
         write_gif(Path(args.gif), recorder, f"{args.gif_policy} {scene} seed {seed}")
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(report, indent=1) + "\n")
-    # Per-episode records are large: beside the summary, for analysis, not for the model folder.
-    out.with_suffix(".episodes.json").write_text(json.dumps(results) + "\n")
     out.with_suffix(".md").write_text(markdown(report))
     plot(out.with_suffix(".png"), report)
     print(markdown(report))
