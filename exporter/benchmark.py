@@ -187,9 +187,14 @@ def main(argv: list[str] | None = None) -> int:
         q = getattr(parity, key)
         if q is not None:
             gate = "; ".join(q.gate_failures()) or "passes"
+            conflict = (
+                ""
+                if q.conflict_decision_flips is None
+                else f"conflict decisions flipped {q.conflict_decision_flips:.1%} at {q.conflict_threshold}, "
+            )
             print(
                 f"{key}: top-1 agreement {q.top1_agreement:.1%}, near-tie agreement {q.near_tie_agreement:.1%}, "  # noqa: T201
-                f"|delta top-1 p| p99 {q.delta_top1_probability_p99:.3f}, decisions flipped {q.decision_flips:.1%} at {q.threshold}, "
+                f"|delta top-1 p| p99 {q.delta_top1_probability_p99:.3f}, decisions flipped {q.decision_flips:.1%} at {q.threshold}, {conflict}"
                 f"top-10 overlap {q.top10_overlap_mean:.2f} (min {q.top10_overlap_min}), max |logit diff| {q.max_abs_logit_diff:.2e} "
                 f"on {q.samples} {parity.source}; gate: {gate}"
             )

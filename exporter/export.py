@@ -125,10 +125,10 @@ def export(
 ) -> Path:
     """Writes OUT/NAME/VERSION. With `int8`, the quantised planner is measured against PyTorch and
     written only if it passes the parity gate (or with `force`); its figures are recorded either way.
-    `switching` is the model's rule, recorded for the service; parity counts flipped decisions at
-    its confidence threshold (default: the old global rule, 0.2 and no conflict switching)."""
+    `switching` is the model's rule, recorded for the service; parity counts the decisions each
+    graph flips under it (default: the old global rule, 0.2 and no conflict switching)."""
     switching = switching or Switching()
-    threshold = switching.confidence_threshold
+    rule = (switching.confidence_threshold, switching.conflict_threshold)
     model, provenance = load_checkpoint(checkpoint)
     model = model.float().eval()
     root = out / name
@@ -158,12 +158,12 @@ def export(
         "source": "validation samples" if data else "seeded random scenes",
         "encoder": encoder_parity(model, target / "encoder.onnx", images),
         "planner_fp32": planner_parity(
-            model, ort_session(target / "planner.onnx"), "planner.onnx", *inputs, True, threshold
+            model, ort_session(target / "planner.onnx"), "planner.onnx", *inputs, True, *rule
         ),
     }
     files = {"planner": "planner.onnx", "encoder": "encoder.onnx", "vocabulary": "vocabulary.npy"}
     if int8:
-        measured.update(_gated_variants(model, target, inputs, threshold, force, files))
+        measured.update(_gated_variants(model, target, inputs, rule, force, files))
     if optimize:
         for key in [k for k in files if k != "vocabulary"]:
             dst = files[key].replace(".onnx", ".opt.onnx")
@@ -200,7 +200,7 @@ def _write_graphs(model: VADv2, target: Path, inputs: tuple[np.ndarray, ...]) ->
 
 
 def _gated_variants(
-    model: VADv2, target: Path, inputs: tuple, threshold: float, force: bool, files: dict[str, str]
+    model: VADv2, target: Path, inputs: tuple, rule: tuple[float, float], force: bool, files: dict[str, str]
 ) -> dict:
     """Writes the quantised planners (int8: all of planner.onnx; int8_rerank: the first pass of
     RerankPlannerGraph), measures each against PyTorch, and keeps a file (adds it to `files`)
@@ -219,7 +219,7 @@ def _gated_variants(
     out = {"rerank_k": min(RERANK_K, model.config.vocab_size)}
     for variant in QUANTISED_VARIANTS:
         name = f"planner.{variant}.onnx"
-        figures = planner_parity(model, ort_session(target / name), name, *inputs, False, threshold)
+        figures = planner_parity(model, ort_session(target / name), name, *inputs, False, *rule)
         failures = figures.gate_failures()
         if not failures or force:
             files[planner_key(variant)] = name

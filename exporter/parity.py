@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from vadv2.contract.conflict import conflict_mass
 from vadv2.contract.features import FeatureSpec
 from vadv2.contract.manifest import DEFAULT_CONFIDENCE_THRESHOLD, NEAR_TIE, EncoderParity, PlannerParity
 from vadv2.contract.sessions import ort_session
@@ -77,13 +78,16 @@ def planner_parity(
     candidates: np.ndarray,
     require_top1: bool,
     threshold: float = DEFAULT_CONFIDENCE_THRESHOLD,
+    conflict_threshold: float = 1.0,
 ) -> PlannerParity:
     """Scores the vocabulary and the candidates with PyTorch and with `planner` (an onnxruntime
-    session of a planner graph; `name` names it in errors) from the same (PyTorch) scene tokens: logit differences, plain and near-tie-aware top-1 agreement, top-10
-    overlap, the top-1 probability's change and the switching decisions it flips at `threshold`.
-    Probabilities are over all N + K entries, as the service ranks them."""
+    session of a planner graph; `name` names it in errors) from the same (PyTorch) scene tokens:
+    logit differences, plain and near-tie-aware top-1 agreement, top-10 overlap, the top-1
+    probability's change and the switching decisions it flips at `threshold`, and the conflict
+    mass's change and the decisions it flips at `conflict_threshold`. Probabilities are over all
+    N + K entries, as the service ranks them."""
     with torch.no_grad():
-        scene, _ = model.scene_encoder(torch.from_numpy(images))
+        scene, pred = model.scene_encoder(torch.from_numpy(images))
         nv, eg = torch.from_numpy(navi), torch.from_numpy(ego)
         ref = model.planner(scene, nv, eg).logits.numpy()
         head = model.planner
@@ -105,6 +109,13 @@ def planner_parity(
     k = min(10, logits.shape[1])
     top_ort, top_ref = np.argsort(-logits, axis=1)[:, :k], np.argsort(-ref, axis=1)[:, :k]
     overlap = np.array([len(set(a) & set(b)) for a, b in zip(top_ort, top_ref, strict=True)])
+    vocab = model.vocabulary.numpy()
+    mass_ref, mass_var = np.zeros((2, len(images)))
+    for i in rows:
+        everything = np.concatenate([vocab, candidates[i]])  # (N + K, T, 2)
+        perception = {k: v[i].numpy() for k, v in pred.items()}
+        mass_ref[i] = conflict_mass(p_ref[i], everything, perception)
+        mass_var[i] = conflict_mass(p_var[i], everything, perception)
     result = PlannerParity(
         samples=len(images),
         max_abs_logit_diff=float(np.abs(logits - ref).max()),
@@ -117,6 +128,11 @@ def planner_parity(
         delta_top1_probability_p99=float(np.percentile(delta, 99)),
         decision_flips=float(((top1_ref < threshold) != (top1_var < threshold)).mean()),
         threshold=threshold,
+        conflict_decision_flips=float(
+            ((mass_ref > conflict_threshold) != (mass_var > conflict_threshold)).mean()
+        ),
+        delta_conflict_mass_p99=float(np.percentile(np.abs(mass_var - mass_ref), 99)),
+        conflict_threshold=conflict_threshold,
     )
     if require_top1 and result.top1_agreement < 1.0:
         raise ParityError(

@@ -8,33 +8,12 @@ import time
 
 import numpy as np
 
-from vadv2.contract.conflict import MAP_AHEAD, perceived_conflicts
+from vadv2.contract.conflict import MAP_AHEAD, conflict_mass, perceived_conflicts
 from vadv2.contract.consistency import consistent_ranking, plan_distance
 
 from .engine import ModelInfo
 from .pipeline import PlanJob
 from .protocol import Confidence, PlanResponse
-
-# The conflict signal checks this many of the most probable trajectories, not all N: they hold
-# nearly all the mass, and checking 4,096 costs up to ~14 ms on the event loop.
-CONFLICT_TOP = 256
-
-
-def conflict_mass(
-    probs: np.ndarray,
-    trajectories: np.ndarray,
-    perception: dict[str, np.ndarray],
-    flags: np.ndarray | None = None,
-) -> float:
-    """probs: (N,) over trajectories (N, T, 2) -> the mass of the CONFLICT_TOP most probable that
-    conflict with the perceived scene. flags: (N,) the same check already run on all N."""
-    likely = np.argpartition(-probs, min(CONFLICT_TOP, len(probs)) - 1)[:CONFLICT_TOP]  # (M,)
-    hit = (
-        flags[likely]
-        if flags is not None
-        else perceived_conflicts(trajectories[likely], perception, MAP_AHEAD)
-    )
-    return float(probs[likely][hit].sum())
 
 
 def confidence_of(probs: np.ndarray, conflict: float | None = None) -> Confidence:

@@ -199,3 +199,25 @@ def perceived_conflicts(
     hit = collides(trajectories, boxes, future, np.ones(future.shape[:2], dtype=bool))
     lane = 1.0 / (1.0 + np.exp(-perception["map_logits"][:, 0])) > threshold  # class 0: lane centreline
     return hit | off_road(trajectories, perception["map_points"][lane], reach)
+
+
+# The conflict signal checks this many of the most probable trajectories, not all N: they hold
+# nearly all the mass, and checking 4,096 costs up to ~14 ms on the event loop.
+CONFLICT_TOP = 256
+
+
+def conflict_mass(
+    probs: np.ndarray,
+    trajectories: np.ndarray,
+    perception: dict[str, np.ndarray],
+    flags: np.ndarray | None = None,
+) -> float:
+    """probs: (N,) over trajectories (N, T, 2) -> the mass of the CONFLICT_TOP most probable that
+    conflict with the perceived scene. flags: (N,) the same check already run on all N."""
+    likely = np.argpartition(-probs, min(CONFLICT_TOP, len(probs)) - 1)[:CONFLICT_TOP]  # (M,)
+    hit = (
+        flags[likely]
+        if flags is not None
+        else perceived_conflicts(trajectories[likely], perception, MAP_AHEAD)
+    )
+    return float(probs[likely][hit].sum())

@@ -131,6 +131,7 @@ GATE = {
     "near_tie_agreement": (">=", 0.995),
     "delta_top1_probability_p99": ("<=", 0.01),
     "decision_flips": ("<=", 0.005),
+    "conflict_decision_flips": ("<=", 0.005),
 }
 
 
@@ -163,6 +164,14 @@ class PlannerParity(_Strict):
     delta_top1_probability_p99: float
     decision_flips: float = Field(description="fraction of learned/fallback decisions flipped at `threshold`")
     threshold: float
+    # The conflict rule's decisions (image inputs, the PyTorch encoder's perception for both): the
+    # mass moves with every probability, so a graph that keeps the top-1 may still flip them.
+    # None in manifests written before it was measured.
+    conflict_decision_flips: float | None = Field(
+        None, description="fraction of learned/fallback decisions flipped at `conflict_threshold`"
+    )
+    delta_conflict_mass_p99: float | None = None
+    conflict_threshold: float | None = None
     forced: bool = False  # written with --force although it fails the gate
 
     def gate_failures(self) -> list[str]:
@@ -170,6 +179,8 @@ class PlannerParity(_Strict):
         out = []
         for name, (op, bound) in GATE.items():
             value = getattr(self, name)
+            if value is None:  # not measured by the exporter that wrote it
+                continue
             if not (value >= bound if op == ">=" else value <= bound):
                 out.append(f"{name} {value:.4g} (needs {op} {bound})")
         return out

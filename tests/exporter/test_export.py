@@ -174,7 +174,9 @@ def test_int8_is_written_only_where_it_passes_the_gate(tiny_checkpoint, tiny_dat
     manifest = Manifest.load(tmp_path / "vadv2" / "1")
     # The model's switching rule, for the service; parity counts flipped decisions at it.
     assert (manifest.switching.confidence_threshold, manifest.switching.conflict_threshold) == (0.05, 0.1)
-    assert manifest.parity.planner_fp32.threshold == 0.05
+    fp32 = manifest.parity.planner_fp32
+    assert fp32.threshold == 0.05 and fp32.conflict_threshold == 0.1
+    assert fp32.conflict_decision_flips == 0 and fp32.delta_conflict_mass_p99 < 1e-4
     passed = {}
     for variant in ("int8", "int8_rerank"):
         figures = getattr(manifest.parity, f"planner_{variant}")

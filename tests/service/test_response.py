@@ -8,11 +8,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from vadv2.contract.conflict import MAP_AHEAD
+from vadv2.contract.conflict import CONFLICT_TOP, MAP_AHEAD, conflict_mass
 from vadv2.service.engine import load_manifest
 from vadv2.service.pipeline import decode
 from vadv2.service.protocol import PlanRequest
-from vadv2.service.response import CONFLICT_TOP, confidence_of, conflict_mass, encode
+from vadv2.service.response import confidence_of, encode
 from vadv2.service.settings import Settings
 
 

@@ -47,6 +47,16 @@ def test_a_variant_below_its_parity_gate_is_refused_and_auto_serves_fp32(tiny_mo
     assert "parity gate" in message and "near_tie_agreement 0.9 (needs >= 0.995)" in message
     assert "decision_flips 0.015" in message and "\n" not in message
     assert Engine(model, 1, "auto").planner_variant == "fp32"
+    passing = {"near_tie_agreement": 1.0, "delta_top1_probability_p99": 0.0, "decision_flips": 0.0}
+    (tmp_path / "model").rename(tmp_path / "below")
+    # The conflict rule's decisions are gated too: the top-1 may hold while the mass moves.
+    model = _with_int8_figures(tiny_model_dir, tmp_path, **passing, conflict_decision_flips=0.02)
+    with pytest.raises(ModelDirError, match=r"conflict_decision_flips 0.02 \(needs <= 0.005\)"):
+        Engine(model, 1, "int8")
+    (tmp_path / "model").rename(tmp_path / "conflict")
+    # A manifest from before the conflict check has no figure for it: the rest of the gate decides.
+    model = _with_int8_figures(tiny_model_dir, tmp_path, **passing, conflict_decision_flips=None)
+    assert Engine(model, 1, "auto").planner_variant == "int8"
 
 
 def test_a_variant_that_passed_its_gate_is_served_by_default(tiny_model_dir, tmp_path):
