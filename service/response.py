@@ -48,17 +48,7 @@ def encode(job: PlanJob, row: dict[str, np.ndarray], info: ModelInfo, started: f
     if consistent:
         distance = plan_distance(everything, info.dt, job.previous_plan)  # (N + K,)
         ranked_probs = consistent_ranking(probs, distance, job.consistency_weight)
-        held = int(np.argmax(ranked_probs))
-        if (
-            perceived
-            and not job.rule_filter  # the filter drops conflicting plans and keeps this ranking
-            and held != int(np.argmax(probs))
-            and perceived_conflicts(everything[held : held + 1], row, reach=MAP_AHEAD)[0]
-        ):
-            # Staying on plan never outweighs a conflict the model perceives in it: the plan is
-            # chosen afresh, as without the weight.
-            ranked_probs = probs
-        elif perceived:
+        if perceived:
             # The distribution the ranking follows, p * exp(-w d) normalised: the conflict mass is
             # about the plans the car is about to drive, which the weight pulls towards the last one.
             driven = np.exp(ranked_probs - ranked_probs.max())

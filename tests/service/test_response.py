@@ -78,7 +78,7 @@ def test_conflict_mass_sums_the_likely_plans_that_meet_the_perceived_scene():
 @pytest.fixture
 def plan_one_car_ahead(tiny_model_dir):
     """An image request answered from a fixed model output: the vocabulary is the blocked, the
-    left-lane and the off-road plan (p 0.5, 0.3, 0.2 unless given), the perception `one_car_ahead`."""
+    left-lane and the off-road plan (p 0.5, 0.3, 0.2), the perception `one_car_ahead`."""
     info = load_manifest(tiny_model_dir)
     steps = info.manifest.config.num_waypoints
     info = replace(info, vocabulary=np.stack([straight(0.0), straight(4.0), straight(-3.0)])[:, :steps])
@@ -90,14 +90,11 @@ def plan_one_car_ahead(tiny_model_dir):
     images = np.zeros(info.spec.image_shape, np.uint8)
     settings = Settings(model_dir=tiny_model_dir)
 
-    def plan(previous_plan=None, probabilities=None, **options):
+    def plan(previous_plan=None, **options):
         request = PlanRequest(navi=0, ego_state=[20, 0, 0, 0, 0], confidence_threshold=0.0, **options)
         arrays = {"images": images, **({} if previous_plan is None else {"previous_plan": previous_plan})}
         job = decode(request, arrays, info, settings, time.monotonic())
-        given = (
-            row if probabilities is None else {**row, "probabilities": np.asarray(probabilities, np.float32)}
-        )
-        return encode(job, given, info, time.monotonic())
+        return encode(job, row, info, time.monotonic())
 
     return plan
 
@@ -135,27 +132,3 @@ def test_with_consistency_the_conflict_mass_is_over_the_plans_the_ranking_follow
     assert plan_one_car_ahead(
         previous_plan=held, consistency_weight=5.0, conflict_threshold=0.1
     ).decision.use == ("learned")
-
-
-def as_previous_plan(trajectory: np.ndarray) -> np.ndarray:
-    """(T, 2) waypoints 0.5 s apart -> the (T, 3) rows of (t, x, y) a previous_plan is."""
-    return np.column_stack([(np.arange(len(trajectory)) + 1) * 0.5, trajectory]).astype(np.float32)
-
-
-def test_consistency_does_not_hold_a_plan_that_the_perceived_scene_flags(plan_one_car_ahead):
-    """The weight would keep the car on the off-road plan; perception flags it, so the plan is
-    chosen afresh: the model's top-1, the clear left-lane plan."""
-    probs = [0.2, 0.5, 0.3]  # blocked, left lane, off-road
-    off_road = as_previous_plan(straight(-3.0))
-    assert plan_one_car_ahead(probabilities=probs).trajectories[0].index == 1
-    held = plan_one_car_ahead(previous_plan=off_road, consistency_weight=5.0, probabilities=probs)
-    assert held.trajectories[0].index == 1
-    # A clear held plan is kept over the model's top-1: the weight still works.
-    left = as_previous_plan(straight(4.0))
-    kept = plan_one_car_ahead(previous_plan=left, consistency_weight=5.0, probabilities=[0.5, 0.3, 0.2])
-    assert kept.trajectories[0].index == 1
-    # With the rule filter the flagged plans are dropped and the consistent ranking decides.
-    filtered = plan_one_car_ahead(
-        previous_plan=off_road, consistency_weight=5.0, probabilities=probs, rule_filter=True
-    )
-    assert [t.index for t in filtered.trajectories] == [1]
