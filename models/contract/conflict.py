@@ -220,4 +220,6 @@ def conflict_mass(
         if flags is not None
         else perceived_conflicts(trajectories[likely], perception, MAP_AHEAD)
     )
-    return float(probs[likely][hit].sum())
+    # float32 sums of a whole distribution can land a few ulps above 1, and a conflict threshold of
+    # 1 means "never fall back".
+    return min(float(probs[likely][hit].sum()), 1.0)

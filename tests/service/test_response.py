@@ -73,6 +73,11 @@ def test_conflict_mass_sums_the_likely_plans_that_meet_the_perceived_scene():
     assert conflict_mass(likely_first, many, perception) == 0.0
     blocked_first = np.r_[np.full(n - 1, 0.5 / (n - 1)), 0.5].astype(np.float32)
     assert conflict_mass(blocked_first, many, perception) == pytest.approx(0.5)
+    # Every likely plan conflicts: the float32 sum may pass 1, the mass never does (a conflict
+    # threshold of 1 means never).
+    crowded = np.full(CONFLICT_TOP, np.float32(1.0) / CONFLICT_TOP * (1 + 1e-6), np.float32)
+    assert crowded.sum() > 1.0
+    assert conflict_mass(crowded, np.stack([blocked] * CONFLICT_TOP), perception) == 1.0
 
 
 @pytest.fixture
