@@ -25,6 +25,7 @@ MAX_INPUT_ABS = 1e4  # scene tokens and ego state: layer-normalised features and
 MAX_COORD_M = 1000.0  # candidate trajectory coordinates
 REQUEST_ID_MAX = 128  # characters, the body's request_id and the X-Request-ID header alike
 MAX_CONSISTENCY_WEIGHT = 100.0  # per metre: beyond it every plan but the previous one is ruled out
+MAX_REFINE_TOLERANCE_M = 10.0  # beyond it the refined plan no longer follows the chosen entry
 
 # Strict: a JSON number (int or float), never a bool or a numeric string; an integer literal too
 # large for a float is refused as "not a valid number" instead of overflowing later.
@@ -104,6 +105,14 @@ class PlanOptions(Request):
         le=MAX_CONSISTENCY_WEIGHT,
         description="per metre: rank by p * exp(-weight * d), d the mean distance to previous_plan at its times "
         "(0 or absent: by p alone); probabilities and the confidence stay the model's",
+    )
+    refine_tolerance: Number | None = Field(
+        None,
+        gt=0,
+        le=MAX_REFINE_TOLERANCE_M,
+        description="metres: also return `refined`, the top-1 trajectory after the post-solver: the least-jerk "
+        "motion from ego_state's speed and acceleration near the top-1's waypoints, where this distance from "
+        "a waypoint costs as much as 1 m/s^3 of jerk held for a second (absent: no refinement)",
     )
 
 
@@ -256,6 +265,11 @@ class PlanResponse(BaseModel):
     decision: Decision
     model: ModelRef
     timings: Timings
+    refined: list[Waypoint] | None = Field(
+        None,
+        description="the top-1 trajectory after the post-solver, at the same times, when refine_tolerance was "
+        "given: what to drive where the decision is learned",
+    )
     distribution: list[float] | None = Field(
         None, description="probability per vocabulary entry, when asked for"
     )

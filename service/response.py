@@ -1,5 +1,6 @@
 """The pipeline's last verb: one job's graph outputs -> its ranked PlanResponse (the confidence,
-the learned/fallback decision, the rule filter and the consistency term applied to the ranking)."""
+the learned/fallback decision, the rule filter and the consistency term applied to the ranking,
+the post-solver on the top-1)."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ import numpy as np
 
 from vadv2.contract.conflict import MAP_AHEAD, conflict_mass, perceived_conflicts
 from vadv2.contract.consistency import consistent_ranking, plan_distance
+from vadv2.contract.post_solver import STATE_FIELDS, refine
 
 from .engine import ModelInfo
 from .pipeline import PlanJob
@@ -67,10 +69,11 @@ def encode(job: PlanJob, row: dict[str, np.ndarray], info: ModelInfo, started: f
     top = np.argpartition(-ranked_probs, k - 1)[:k]
     top = top[np.argsort(-ranked_probs[top], kind="stable")]
     steps = info.steps
-    ranked = []
+    ranked, chosen = [], []
     for rank, idx in enumerate(top.tolist(), 1):
         is_vocab = idx < n
         traj = info.vocabulary[idx] if is_vocab else job.candidates[idx - n]
+        chosen.append(traj)
         ranked.append(
             {
                 "rank": rank,
@@ -82,6 +85,13 @@ def encode(job: PlanJob, row: dict[str, np.ndarray], info: ModelInfo, started: f
                 ],
             }
         )
+    refined = None
+    if job.refine_tolerance > 0:
+        speed, accel_x, accel_y = (job.ego_state[info.spec.ego_state_fields.index(f)] for f in STATE_FIELDS)
+        path = refine(
+            chosen[0], info.dt, np.array([speed, 0.0]), np.array([accel_x, accel_y]), job.refine_tolerance
+        )
+        refined = [{"t": t, "x": x, "y": y} for t, (x, y) in zip(steps, path.tolist(), strict=True)]
     # Top-1, margin and entropy are the model's, over the unfiltered distribution (the paper's
     # switching signal); the conflict mass is over the distribution the ranking follows.
     conf = confidence_of(probs, conflict_signal)
@@ -115,6 +125,7 @@ def encode(job: PlanJob, row: dict[str, np.ndarray], info: ModelInfo, started: f
                 "total_ms": (now - job.arrival) * 1000.0,
                 "batch_size": int(job.timings.get("batch_size", 1)),
             },
+            "refined": refined,
             "distribution": vocab_probs.tolist() if job.return_distribution else None,
             "rule_filter": report,
         }

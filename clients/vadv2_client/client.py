@@ -56,6 +56,7 @@ class Plan:
     distribution: np.ndarray | None = None
     rule_filter: dict | None = None  # {"dropped", "kept", "all_conflicting"} when asked for
     conflict_threshold: float | None = None  # image requests: the conflict mass above which it falls back
+    refined: np.ndarray | None = None  # (T, 2): the top-1 after the server's post-solver, when asked for
     raw: dict = field(default_factory=dict, repr=False)
 
     @property
@@ -63,8 +64,11 @@ class Plan:
         return self.decision == "learned"
 
     def learned_trajectory(self) -> np.ndarray | None:
-        """The top-1 trajectory (T, 2), or None when the server says fall back to the rule-based planner."""
-        return self.trajectories[0] if self.use_learned else None
+        """The trajectory (T, 2) to drive: the refined top-1 where refine_tolerance was asked for, else
+        the top-1; None when the server says fall back to the rule-based planner."""
+        if not self.use_learned:
+            return None
+        return self.trajectories[0] if self.refined is None else self.refined
 
     @classmethod
     def from_http(cls, response: httpx.Response) -> Plan:
@@ -78,7 +82,8 @@ class Plan:
                 f"{response.text[:200]!r}",
                 status=response.status_code,
             ) from None
-        if not (np.isfinite(plan.trajectories).all() and np.isfinite(plan.probabilities).all()):
+        arrays = (plan.trajectories, plan.probabilities, *(() if plan.refined is None else (plan.refined,)))
+        if not all(np.isfinite(a).all() for a in arrays):
             raise ServerError(
                 "the plan holds NaN or Inf", status=response.status_code, request_id=plan.request_id
             )
@@ -106,6 +111,9 @@ class Plan:
             else np.asarray(body["distribution"], np.float32),
             rule_filter=body.get("rule_filter"),
             conflict_threshold=body["decision"].get("conflict_threshold"),
+            refined=None
+            if body.get("refined") is None
+            else np.array([[w["x"], w["y"]] for w in body["refined"]], np.float32),
             raw=body,
         )
 
@@ -143,12 +151,15 @@ def build_plan_body(
     conflict_threshold: float | None = None,
     previous_plan: np.ndarray | None = None,
     consistency_weight: float | None = None,
+    refine_tolerance: float | None = None,
     model_version: str | None = None,
     binary: bool = True,
 ) -> _Call:
     """The /plan body for an encoded scene (group -> tokens (M, D) or (tokens, mask)) or images.
     previous_plan: (M, 3) rows of (t s from now, x, y) in the current ego frame, the plan being
     driven; with consistency_weight (per metre) the server prefers trajectories close to it.
+    refine_tolerance (m): the answer's `refined` is the top-1 after the server's post-solver,
+    smoothed from ego_state's speed and acceleration.
     model_version: a served version (GET /model lists them); None: the newest serving one."""
     options = {
         "top_k": top_k,
@@ -159,6 +170,7 @@ def build_plan_body(
         "rule_filter": rule_filter or None,
         "conflict_threshold": conflict_threshold,
         "consistency_weight": consistency_weight,
+        "refine_tolerance": refine_tolerance,
         "model_version": model_version,
     }
     options = {k: v for k, v in options.items() if v is not None}

@@ -276,6 +276,14 @@ def main(argv: list[str] | None = None) -> int:
         "service prefers trajectories close to it (default 0: every plan chosen afresh)",
     )
     cl.add_argument(
+        "--refine",
+        type=non_negative_number,
+        default=0.0,
+        help="the VADv2 policies ask for the service's post-solver with this refine_tolerance (m) and drive "
+        "the refined top-1: the least-jerk plan from the ego's speed and acceleration near the chosen entry "
+        "(default 0: drive the entry as it is)",
+    )
+    cl.add_argument(
         "--threshold",
         type=probability,
         help="confidence threshold of vadv2-switch (default: the served model's rule)",

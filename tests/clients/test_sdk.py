@@ -88,6 +88,23 @@ def test_a_heavy_consistency_weight_holds_to_the_previous_plan(live_server, bina
         np.testing.assert_array_equal(off.indices, free.indices)
 
 
+@pytest.mark.parametrize("binary", [True, False])
+def test_the_post_solver_refines_the_plan_to_drive(live_server, binary):
+    with PlannerClient(live_server.url, binary=binary) as client:
+        s = scene(client.model_info(), 4)
+        plain = client.plan(s, EGO, top_k=2, confidence_threshold=0.0)
+        plan = client.plan(s, EGO, top_k=2, confidence_threshold=0.0, refine_tolerance=1.0)
+        assert plain.refined is None
+        np.testing.assert_array_equal(plain.learned_trajectory(), plain.trajectories[0])
+        assert plan.refined.shape == plan.trajectories[0].shape and np.isfinite(plan.refined).all()
+        np.testing.assert_array_equal(plan.indices, plain.indices)  # the ranking is the model's
+        assert 0.0 < np.abs(plan.refined - plan.trajectories[0]).max() < 5.0  # near the top-1, not it
+        np.testing.assert_array_equal(plan.learned_trajectory(), plan.refined)
+        with pytest.raises(ValidationError) as exc:
+            client.plan(s, EGO, refine_tolerance=0.0)
+        assert exc.value.status == 422 and exc.value.field == "refine_tolerance"
+
+
 def test_images_from_array_and_png_files(live_server, tmp_path):
     from PIL import Image
 

@@ -394,3 +394,19 @@ def test_the_plan_being_followed_is_sent_in_the_current_ego_frame():
     np.testing.assert_allclose(rows[:, 2], 0.0, atol=0.05)
     assert _consistency(ego, 0.0) == {}
     env.close()
+
+
+def test_the_post_solvers_plan_is_driven_and_rides_smoother(tiny_model_dir, tmp_path):
+    jerk = {}
+    for tol in (0.0, 1.0):
+        out = tmp_path / f"cl-refine-{tol}.json"
+        argv = ["closed-loop", "--model-dir", str(tiny_model_dir), "--policies", "vadv2", "--episodes", "2"]
+        argv += ["--duration", "8", "--workers", "1", "--env", "highway-2lane", "--refine", str(tol)]
+        assert evaluate([*argv, "--out", str(out)]) == 0
+        report = json.loads(out.read_text())
+        assert report["refine_tolerance"] == tol
+        assert ("post-solver" in out.with_suffix(".md").read_text().splitlines()[0]) == (tol > 0)
+        jerk[tol] = report["policies"]["vadv2"]["mean_abs_jerk"]
+    # The tiny model's plans jump between unrelated entries; eased in from the car's motion, the
+    # ride is far smoother.
+    assert jerk[1.0] < 0.6 * jerk[0.0]

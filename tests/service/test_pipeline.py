@@ -399,6 +399,36 @@ def test_encode_holds_to_the_previous_plan_by_the_consistency_weight(info, setti
     assert ranks[5.0][0] == 40
 
 
+def test_encode_refines_the_top1_from_the_ego_state_when_asked(info, settings):
+    # The model prefers entry 40 (19 m/s); the car drives 12 m/s, accelerating at 0.5 m/s^2.
+    vocab = np.full(N, 0.5 / (N - 1))
+    vocab[40] = 0.5
+    plain = encode(scene_job(info, settings), outputs(vocab, []), info, started=50.0)
+    assert plain.refined is None
+    resp = encode(scene_job(info, settings, refine_tolerance=1.0), outputs(vocab, []), info, started=50.0)
+    entry = info.vocabulary[40]
+    assert resp.trajectories[0].index == 40
+    np.testing.assert_array_equal(
+        [w.x for w in resp.trajectories[0].waypoints], entry[:, 0]
+    )  # the entry as is
+    refined = np.array([[w.x, w.y] for w in resp.refined])  # (T, 2)
+    assert [w.t for w in resp.refined] == [w.t for w in resp.trajectories[0].waypoints]
+    assert 12.0 < refined[0, 0] / CONFIG.dt < 19.0 - 2.0  # eased in from the car's own speed
+    assert (refined[:, 0] <= entry[:, 0] + 1e-3).all()  # behind the faster entry all the way
+    # The ranking, the confidence and the decision stay the model's.
+    assert [t.index for t in resp.trajectories] == [t.index for t in plain.trajectories]
+    assert resp.confidence == plain.confidence and resp.decision == plain.decision
+
+
+def test_decode_refuses_refinement_for_a_model_without_the_motion_fields(info, settings):
+    config = replace(CONFIG, ego_state_fields=("speed", "yaw_rate"))
+    other = replace(info, spec=FeatureSpec.from_config(config))
+    req = ScenePlanRequest.model_validate(scene_body(ego_state=[12.0, 0.0], refine_tolerance=1.0))
+    with pytest.raises(InputError) as err:
+        decode(req, {}, other, settings, 50.0)
+    assert err.value.field == "refine_tolerance" and "accel_x" in err.value.message
+
+
 def test_encode_top_k_beyond_n_plus_k_returns_everything_once(info, tmp_path):
     (tmp_path / "manifest.json").write_text("{}")
     wide = Settings(model_dir=tmp_path, max_top_k=200)

@@ -118,6 +118,7 @@ def run(args) -> int:
         args.plan_hz,
         args.consistency,
         conflict_threshold,
+        args.refine,
     )
     base = SEED_BASE[args.split] if args.seed is None else args.seed
     seeds = [(scenes[i % len(scenes)], base + i) for i in range(args.episodes)]
@@ -169,6 +170,7 @@ def run(args) -> int:
         "duration_s": args.duration,
         "plan_hz": args.plan_hz,
         "consistency_weight": args.consistency,
+        "refine_tolerance": args.refine,
         "conflict_threshold": conflict_threshold,
         "planner": str(source),
         "baseline": args.baseline,

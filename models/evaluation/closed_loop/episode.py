@@ -96,6 +96,7 @@ class LoopSettings:
     plan_hz: int = 2
     consistency: float = 0.0  # the learned planner's consistency_weight (per metre); 0: off
     conflict_threshold: float = 1.0  # vadv2-switch also falls back above this conflict mass; 1: never
+    refine: float = 0.0  # the learned planner's refine_tolerance (m): drive its post-solver's plan; 0: off
 
 
 _PLANNERS: dict[tuple, object] = {}
@@ -188,6 +189,7 @@ def run_episode(
                 else {
                     "conflict_threshold": settings.conflict_threshold if switching else 1.0,
                     **_consistency(ego, settings.consistency),
+                    **({"refine_tolerance": settings.refine} if settings.refine > 0 else {}),
                 }
             )
             plan = planner.plan(
@@ -205,10 +207,11 @@ def run_episode(
             steps += 1
             fallbacks += not plan.use_learned
             latency.append(latency_ms)
+            trajectory = plan.learned_trajectory()  # the post-solver's where it was asked for
             ego.follow(
-                plan_to_world(plan.trajectories[0], ego.position, ego.heading, config.dt)
-                if plan.use_learned
-                else None
+                None
+                if trajectory is None
+                else plan_to_world(trajectory, ego.position, ego.heading, config.dt)
             )
         if recorder is not None:
             recorder.append(snapshot_frame(env, ego, plan, latency_ms, config.dt))

@@ -43,7 +43,8 @@ class ServicePlanner:
         self.client = PlannerClient(url, timeout=30.0)
 
     def plan(self, images, ego_state, navi, threshold: float, rule_filter: bool, **options) -> Plan:
-        """options: conflict_threshold, previous_plan and consistency_weight, as the SDK takes them."""
+        """options: conflict_threshold, previous_plan, consistency_weight and refine_tolerance, as the
+        SDK takes them."""
         return self.client.plan_images(
             images,
             [float(v) for v in ego_state],
@@ -76,6 +77,7 @@ class ModelDirPlanner:
         conflict_threshold=None,
         previous_plan=None,
         consistency_weight=None,
+        refine_tolerance=None,
     ) -> Plan:
         from vadv2.service.pipeline import decode, run_batch
         from vadv2.service.protocol import PlanRequest
@@ -89,6 +91,7 @@ class ModelDirPlanner:
             rule_filter=rule_filter,
             conflict_threshold=conflict_threshold,
             consistency_weight=consistency_weight,
+            refine_tolerance=refine_tolerance,
         )
         arrays = {"images": images, **({"previous_plan": previous_plan} if previous_plan is not None else {})}
         job = decode(req, arrays, self.engine.info, self.settings, time.monotonic())

@@ -95,13 +95,13 @@ def markdown(report: dict) -> str:
         return f.format(v) + (f" [{ci[0]:.0%}, {ci[1]:.0%}]" if ci else "")
 
     pols = report["policies"]
+    options = [f"Planning at {report.get('plan_hz', 2)} Hz"]
+    if report.get("consistency_weight"):
+        options.append(f"consistency weight {report['consistency_weight']:g} per metre")
+    if report.get("refine_tolerance"):
+        options.append(f"the post-solver's refined plan driven (tolerance {report['refine_tolerance']:g} m)")
     lines = [
-        f"Planning at {report.get('plan_hz', 2)} Hz"
-        + (
-            f", consistency weight {report['consistency_weight']:g} per metre."
-            if report.get("consistency_weight")
-            else "."
-        ),
+        ", ".join(options) + ".",
         "",
         "| policy | episodes | " + " | ".join(label for _, label, _ in ROWS) + " |",
         "| --- | --- |" + " --- |" * len(ROWS),
