@@ -25,7 +25,9 @@ MAX_INPUT_ABS = 1e4  # scene tokens and ego state: layer-normalised features and
 MAX_COORD_M = 1000.0  # candidate trajectory coordinates
 REQUEST_ID_MAX = 128  # characters, the body's request_id and the X-Request-ID header alike
 MAX_CONSISTENCY_WEIGHT = 100.0  # per metre: beyond it every plan but the previous one is ruled out
-MAX_REFINE_TOLERANCE_M = 10.0  # beyond it the refined plan no longer follows the chosen entry
+# The post-solver's tolerance: below 1 cm the refined plan is the entry (and the weight 1/tol^2
+# overflows for the smallest floats); beyond 10 m it no longer follows the entry.
+MIN_REFINE_TOLERANCE_M, MAX_REFINE_TOLERANCE_M = 0.01, 10.0
 
 # Strict: a JSON number (int or float), never a bool or a numeric string; an integer literal too
 # large for a float is refused as "not a valid number" instead of overflowing later.
@@ -108,7 +110,7 @@ class PlanOptions(Request):
     )
     refine_tolerance: Number | None = Field(
         None,
-        gt=0,
+        ge=MIN_REFINE_TOLERANCE_M,
         le=MAX_REFINE_TOLERANCE_M,
         description="metres: also return `refined`, the top-1 trajectory after the post-solver: the least-jerk "
         "motion from ego_state's speed and acceleration near the top-1's waypoints, where this distance from "

@@ -30,6 +30,8 @@ def refinement_matrix(steps: int, dt: float, tolerance: float) -> np.ndarray:
     `dt` apart from t = 0 (the ego, not included), its velocity and acceleration now. The least
     squares of the integral of squared jerk over the grid's positions q_1..q_n (q_0 = 0), plus the
     squared distance to each waypoint over `tolerance`^2, is linear in those inputs."""
+    if not 0.0 < tolerance < np.inf:
+        raise ValueError(f"tolerance must be a positive number of metres, got {tolerance}")
     per = max(round(dt / GRID_S), 1)  # grid steps per waypoint step
     n, h = steps * per, dt / per
     # Third differences j_k = (q_k - 3 q_{k-1} + 3 q_{k-2} - q_{k-3}) / h^3, k = 1..n, over the

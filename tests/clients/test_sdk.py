@@ -100,9 +100,10 @@ def test_the_post_solver_refines_the_plan_to_drive(live_server, binary):
         np.testing.assert_array_equal(plan.indices, plain.indices)  # the ranking is the model's
         assert 0.0 < np.abs(plan.refined - plan.trajectories[0]).max() < 5.0  # near the top-1, not it
         np.testing.assert_array_equal(plan.learned_trajectory(), plan.refined)
-        with pytest.raises(ValidationError) as exc:
-            client.plan(s, EGO, refine_tolerance=0.0)
-        assert exc.value.status == 422 and exc.value.field == "refine_tolerance"
+        for bad in (0.0, 1e-323, 11.0):  # the smallest floats would overflow the solver's weight
+            with pytest.raises(ValidationError) as exc:
+                client.plan(s, EGO, refine_tolerance=bad)
+            assert exc.value.status == 422 and exc.value.field == "refine_tolerance"
 
 
 def test_images_from_array_and_png_files(live_server, tmp_path):

@@ -65,6 +65,9 @@ def test_any_plan_gives_finite_waypoints_at_its_times():
         entry = plan(rng.uniform(0, 35), rng.uniform(-4, 2), rng.uniform(-4, 4))
         out = refine(entry, DT, np.array([v0, 0.0]), np.array([a0, rng.uniform(-1, 1)]), rng.uniform(0.1, 3))
         assert out.shape == (6, 2) and out.dtype == np.float32 and np.isfinite(out).all()
+    for bad in (0.0, -1.0, np.inf):
+        with pytest.raises(ValueError, match="tolerance"):
+            refine(plan(20.0), DT, np.array([20.0, 0.0]), np.zeros(2), bad)
 
 
 def test_lateral_moves_are_smoothed_both_ways():
