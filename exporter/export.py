@@ -23,7 +23,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from vadv2.contract.arguments import integer_at_least, model_name, probability, version_number
+from vadv2.contract.arguments import (
+    integer_at_least,
+    model_name,
+    probability,
+    refine_tolerance,
+    version_number,
+)
 from vadv2.contract.manifest import (
     DEFAULT_CONFIDENCE_THRESHOLD,
     QUANTISED_VARIANTS,
@@ -31,11 +37,13 @@ from vadv2.contract.manifest import (
     GraphSpec,
     Manifest,
     Parity,
+    PostSolver,
     SourceCheckpoint,
     Switching,
     planner_key,
     sha256_file,
 )
+from vadv2.contract.post_solver import missing_state_fields
 from vadv2.contract.sessions import ort_session
 from vadv2.models.checkpoint import CheckpointError, load_checkpoint
 from vadv2.models.model import VADv2
@@ -122,15 +130,20 @@ def export(
     samples: int,
     force: bool = False,
     switching: Switching | None = None,
+    post_solver: PostSolver | None = None,
 ) -> Path:
     """Writes OUT/NAME/VERSION. With `int8`, the quantised planner is measured against PyTorch and
     written only if it passes the parity gate (or with `force`); its figures are recorded either way.
     `switching` is the model's rule, recorded for the service; parity counts the decisions each
-    graph flips under it (default: the old global rule, 0.2 and no conflict switching)."""
+    graph flips under it (default: the old global rule, 0.2 and no conflict switching).
+    `post_solver` is the refinement the service applies where a request names none (default: none)."""
     switching = switching or Switching()
+    post_solver = post_solver or PostSolver()
     rule = (switching.confidence_threshold, switching.conflict_threshold)
     model, provenance = load_checkpoint(checkpoint)
     model = model.float().eval()
+    if post_solver.refine_tolerance > 0 and (reason := missing_state_fields(model.config.ego_state_fields)):
+        raise ValueError(f"--refine-tolerance: {reason}")  # before minutes of parity, not after
     root = out / name
     version = version or next_version(root)
     target = root / version
@@ -170,7 +183,16 @@ def export(
             optimize_offline(target / files[key], target / dst)
             files[f"{key}_optimized"] = dst
     _write_manifest(
-        model, target, name, version, checkpoint, provenance, files, Parity(**measured), switching
+        model,
+        target,
+        name,
+        version,
+        checkpoint,
+        provenance,
+        files,
+        Parity(**measured),
+        switching,
+        post_solver,
     )
     return target
 
@@ -257,6 +279,7 @@ def _write_manifest(
     files: dict[str, str],
     parity: Parity,
     switching: Switching,
+    post_solver: PostSolver,
 ) -> None:
     import onnx
     import onnxruntime
@@ -286,6 +309,7 @@ def _write_manifest(
         },
         parity=parity,
         switching=switching,
+        post_solver=post_solver,
     ).write(target)
 
 
@@ -343,6 +367,13 @@ def main(argv: list[str] | None = None) -> int:
         "default on image requests (default 1: never)",
     )
     parser.add_argument(
+        "--refine-tolerance",
+        type=refine_tolerance,
+        default=0.0,
+        help="the model's post-solver tolerance (m): the service refines every plan's top-1 with it where a "
+        "request names no refine_tolerance; needs ego_state speed, accel_x and accel_y (default 0: only when asked)",
+    )
+    parser.add_argument(
         "--optimize",
         action="store_true",
         help="also save onnxruntime-optimised graphs so the service starts faster",
@@ -372,6 +403,7 @@ def main(argv: list[str] | None = None) -> int:
             args.parity_samples,
             args.force,
             Switching(confidence_threshold=args.threshold, conflict_threshold=args.conflict_threshold),
+            PostSolver(refine_tolerance=args.refine_tolerance),
         )
     except (CheckpointError, ParityError, OSError, ValueError) as exc:  # OSError: --out is a file, ...
         print(f"vadv2-export: error: {exc}", file=sys.stderr)  # noqa: T201

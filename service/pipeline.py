@@ -15,7 +15,7 @@ import numpy as np
 from vadv2.contract.consistency import MAX_PREVIOUS_POINTS
 from vadv2.contract.features import InputError
 from vadv2.contract.manifest import Switching
-from vadv2.contract.post_solver import STATE_FIELDS
+from vadv2.contract.post_solver import missing_state_fields
 
 from .engine import Engine, ModelInfo
 from .protocol import (
@@ -243,13 +243,11 @@ def decode(
         )
     ego_value = arrays.get("ego_state", req.ego_state)
     ego = info.spec.ego_state(ego_value)
-    if req.refine_tolerance is not None and (
-        missing := [f for f in STATE_FIELDS if f not in info.spec.ego_state_fields]
-    ):
-        raise InputError(
-            "refine_tolerance",
-            f"the post-solver starts from ego_state fields {list(STATE_FIELDS)}; this model has no {missing}",
-        )
+    refine_tolerance = (
+        info.manifest.post_solver.refine_tolerance if req.refine_tolerance is None else req.refine_tolerance
+    )
+    if refine_tolerance > 0 and (reason := missing_state_fields(info.spec.ego_state_fields)):
+        raise InputError("refine_tolerance", reason)
     # The range is checked on the numbers as sent: float32 rounds 10000.0004 to the limit itself.
     sent = list(ego_value.values()) if isinstance(ego_value, dict) else ego_value
     if np.abs(np.asarray(sent, np.float64)).max(initial=0) > MAX_INPUT_ABS:
@@ -290,7 +288,7 @@ def decode(
         decode_ms=(time.perf_counter() - start) * 1000.0,
         previous_plan=previous,
         consistency_weight=req.consistency_weight or 0.0,
-        refine_tolerance=req.refine_tolerance or 0.0,
+        refine_tolerance=refine_tolerance,
         conflict_threshold=(rule.conflict_threshold if conflict_threshold is None else conflict_threshold)
         if has_images
         else None,

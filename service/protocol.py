@@ -15,9 +15,19 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Discriminator, Field, Strict, Tag
+from pydantic import (
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Discriminator,
+    Field,
+    Strict,
+    Tag,
+    field_validator,
+)
 
-from vadv2.contract.manifest import Parity, Switching, TensorSpec
+from vadv2.contract.manifest import Parity, PostSolver, Switching, TensorSpec
+from vadv2.contract.post_solver import MAX_TOLERANCE_M, MIN_TOLERANCE_M, tolerance_problem
 
 # Limits that are part of the contract: the server refuses beyond them, the schema says so.
 MAX_TOKENS_PER_GROUP = 1024
@@ -25,9 +35,6 @@ MAX_INPUT_ABS = 1e4  # scene tokens and ego state: layer-normalised features and
 MAX_COORD_M = 1000.0  # candidate trajectory coordinates
 REQUEST_ID_MAX = 128  # characters, the body's request_id and the X-Request-ID header alike
 MAX_CONSISTENCY_WEIGHT = 100.0  # per metre: beyond it every plan but the previous one is ruled out
-# The post-solver's tolerance: below 1 cm the refined plan is the entry (and the weight 1/tol^2
-# overflows for the smallest floats); beyond 10 m it no longer follows the entry.
-MIN_REFINE_TOLERANCE_M, MAX_REFINE_TOLERANCE_M = 0.01, 10.0
 
 # Strict: a JSON number (int or float), never a bool or a numeric string; an integer literal too
 # large for a float is refused as "not a valid number" instead of overflowing later.
@@ -110,12 +117,20 @@ class PlanOptions(Request):
     )
     refine_tolerance: Number | None = Field(
         None,
-        ge=MIN_REFINE_TOLERANCE_M,
-        le=MAX_REFINE_TOLERANCE_M,
+        ge=0,
+        le=MAX_TOLERANCE_M,
         description="metres: also return `refined`, the top-1 trajectory after the post-solver: the least-jerk "
         "motion from ego_state's speed and acceleration near the top-1's waypoints, where this distance from "
-        "a waypoint costs as much as 1 m/s^3 of jerk held for a second (absent: no refinement)",
+        f"a waypoint costs as much as 1 m/s^3 of jerk held for a second; 0 or {MIN_TOLERANCE_M:g} to "
+        f"{MAX_TOLERANCE_M:g} (absent: the model's own, GET /model `post_solver`; 0: no refinement)",
     )
+
+    @field_validator("refine_tolerance")
+    @classmethod
+    def _tolerance(cls, v: float | None) -> float | None:
+        if v is not None and (problem := tolerance_problem(v)):
+            raise ValueError(problem)
+        return v
 
 
 class SceneGroupInput(Request):
@@ -337,6 +352,10 @@ class ModelSummary(BaseModel):
     switching: Switching = Field(
         description="the rule this version's plans are decided by where a request sets none: the "
         "server's settings where given, else the model's own (its manifest's)"
+    )
+    post_solver: PostSolver = Field(
+        description="the refine_tolerance this version's top-1 is refined with where a request names none "
+        "(its manifest's; 0: only when asked)"
     )
 
 

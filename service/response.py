@@ -11,7 +11,7 @@ import numpy as np
 
 from vadv2.contract.conflict import MAP_AHEAD, conflict_mass, perceived_conflicts
 from vadv2.contract.consistency import consistent_ranking, plan_distance
-from vadv2.contract.post_solver import STATE_FIELDS, refine
+from vadv2.contract.post_solver import refine_from_state
 
 from .engine import ModelInfo
 from .pipeline import PlanJob
@@ -87,9 +87,8 @@ def encode(job: PlanJob, row: dict[str, np.ndarray], info: ModelInfo, started: f
         )
     refined = None
     if job.refine_tolerance > 0:
-        speed, accel_x, accel_y = (job.ego_state[info.spec.ego_state_fields.index(f)] for f in STATE_FIELDS)
-        path = refine(
-            chosen[0], info.dt, np.array([speed, 0.0]), np.array([accel_x, accel_y]), job.refine_tolerance
+        path = refine_from_state(
+            chosen[0], info.dt, job.ego_state, info.spec.ego_state_fields, job.refine_tolerance
         )
         refined = [{"t": t, "x": x, "y": y} for t, (x, y) in zip(steps, path.tolist(), strict=True)]
     # Top-1, margin and entropy are the model's, over the unfiltered distribution (the paper's

@@ -120,6 +120,7 @@ async def model(
         vocabulary=info.vocabulary.tolist() if vocabulary else None,
         versions=versions,
         switching=switching(m.switching, st.settings),
+        post_solver=m.post_solver,
     )
 
 

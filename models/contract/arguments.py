@@ -7,6 +7,8 @@ import argparse
 import math
 import re
 
+from .post_solver import tolerance_problem
+
 
 def integer_at_least(low: int):
     def parse(text: str) -> int:
@@ -50,6 +52,14 @@ def probability(text: str) -> float:
     value = _finite(text)
     if not 0 <= value <= 1:
         raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {value:g}")
+    return value
+
+
+def refine_tolerance(text: str) -> float:
+    """The post-solver's tolerance in metres; 0: no refinement."""
+    value = _finite(text)
+    if problem := tolerance_problem(value):
+        raise argparse.ArgumentTypeError(problem)
     return value
 
 

@@ -21,9 +21,12 @@ from pydantic import (
     InstanceOf,
     PlainSerializer,
     ValidationError,
+    field_validator,
+    model_validator,
 )
 
 from .config import VADv2Config
+from .post_solver import missing_state_fields, tolerance_problem
 
 # 2: each fact once (schema 1 also kept navi classes, ego fields and scene groups at the top level).
 MANIFEST_SCHEMA = 2
@@ -148,6 +151,22 @@ class Switching(_Strict):
     )
 
 
+class PostSolver(_Strict):
+    """How the service refines the top-1 where a request names no refine_tolerance. Like the
+    switching rule it belongs to a model: chosen with it on closed-loop val seeds, exported with it."""
+
+    refine_tolerance: float = Field(
+        0.0, description="m: the post-solver's tolerance for every plan; 0: refine only when a request asks"
+    )
+
+    @field_validator("refine_tolerance")
+    @classmethod
+    def _tolerance(cls, v: float) -> float:
+        if problem := tolerance_problem(v):
+            raise ValueError(problem)
+        return v
+
+
 class PlannerParity(_Strict):
     """A planner graph against PyTorch on the same scene tokens."""
 
@@ -220,6 +239,15 @@ class Manifest(_Strict):
     versions: dict[str, str]
     parity: Parity
     switching: Switching = Switching()  # an export from before the rule was recorded: the old default
+    post_solver: PostSolver = PostSolver()  # an export from before it was recorded: refine when asked
+
+    @model_validator(mode="after")
+    def _refinable(self) -> Manifest:
+        if self.post_solver.refine_tolerance > 0 and (
+            reason := missing_state_fields(self.config.ego_state_fields)
+        ):
+            raise ValueError(f"post_solver: {reason}")
+        return self
 
     def variant_problem(self, variant: str) -> str | None:
         """Why the planner `variant` may not be served from this export (None: it may)."""

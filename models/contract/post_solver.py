@@ -21,6 +21,16 @@ GRID_S = 0.1  # the solver's time step (at most): the simulator's, and a car con
 # The ego_state fields the refinement starts from: the motion now, in the ego frame.
 STATE_FIELDS = ("speed", "accel_x", "accel_y")
 JERK_SCALE = 1.0  # m/s^3: the jerk that costs as much as `tolerance` metres of distance to the entry
+# The tolerances a request or a manifest may name: below 1 cm the refined plan is the entry (and
+# the weight 1/tol^2 overflows for the smallest floats); beyond 10 m it no longer follows the entry.
+MIN_TOLERANCE_M, MAX_TOLERANCE_M = 0.01, 10.0
+
+
+def tolerance_problem(tolerance: float) -> str | None:
+    """Why `tolerance` is not a setting of the post-solver (0: off); None where it is one."""
+    if tolerance == 0 or MIN_TOLERANCE_M <= tolerance <= MAX_TOLERANCE_M:
+        return None
+    return f"must be 0 (no refinement) or between {MIN_TOLERANCE_M:g} and {MAX_TOLERANCE_M:g} m, got {tolerance:g}"
 
 
 # Bounded: a client may send any tolerance, and each costs one solve.
@@ -69,3 +79,24 @@ def refine(
     m = refinement_matrix(len(w), float(dt), float(tolerance))  # (T + 1, T + 3)
     inputs = np.concatenate([w, np.stack([velocity, accel]).astype(np.float64)])  # (T + 3, 2)
     return (m @ inputs)[:-1].astype(np.float32)  # (T, 2)
+
+
+def missing_state_fields(fields: tuple[str, ...]) -> str | None:
+    """Why a model whose ego_state is laid out as `fields` cannot be refined; None where it can."""
+    missing = [f for f in STATE_FIELDS if f not in fields]
+    return (
+        f"the post-solver starts from ego_state fields {list(STATE_FIELDS)}; this model has no {missing}"
+        if missing
+        else None
+    )
+
+
+def refine_from_state(
+    trajectory: np.ndarray, dt: float, ego_state, fields: tuple[str, ...], tolerance: float
+) -> np.ndarray:
+    """`refine` from an ego_state vector laid out as `fields` (the feature spec's). The speed is
+    along the ego's heading, so the velocity is (speed, 0)."""
+    if reason := missing_state_fields(fields):
+        raise ValueError(reason)
+    speed, accel_x, accel_y = (float(ego_state[fields.index(f)]) for f in STATE_FIELDS)
+    return refine(trajectory, dt, np.array([speed, 0.0]), np.array([accel_x, accel_y]), tolerance)

@@ -27,6 +27,7 @@ from vadv2.contract.arguments import (
     positive_number,
     probabilities,
     probability,
+    refine_tolerance,
 )
 from vadv2.contract.config import VADv2Config
 from vadv2.contract.features import FeatureSpec
@@ -277,11 +278,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     cl.add_argument(
         "--refine",
-        type=non_negative_number,
-        default=0.0,
-        help="the VADv2 policies ask for the service's post-solver with this refine_tolerance (m) and drive "
-        "the refined top-1: the least-jerk plan from the ego's speed and acceleration near the chosen entry "
-        "(default 0: drive the entry as it is)",
+        type=refine_tolerance,
+        default=None,
+        help="the learned policies (VADv2 and the deterministic baseline) refine their top-1 with the "
+        "service's post-solver at this refine_tolerance (m) and drive it: the least-jerk plan from the ego's "
+        "speed and acceleration near the chosen trajectory; 0: drive it as it is (default: the served "
+        "model's post_solver)",
     )
     cl.add_argument(
         "--threshold",

@@ -100,7 +100,8 @@ def test_the_post_solver_refines_the_plan_to_drive(live_server, binary):
         np.testing.assert_array_equal(plan.indices, plain.indices)  # the ranking is the model's
         assert 0.0 < np.abs(plan.refined - plan.trajectories[0]).max() < 5.0  # near the top-1, not it
         np.testing.assert_array_equal(plan.learned_trajectory(), plan.refined)
-        for bad in (0.0, 1e-323, 11.0):  # the smallest floats would overflow the solver's weight
+        assert client.plan(s, EGO, top_k=2, confidence_threshold=0.0, refine_tolerance=0.0).refined is None
+        for bad in (0.005, 1e-323, 11.0):  # the smallest floats would overflow the solver's weight
             with pytest.raises(ValidationError) as exc:
                 client.plan(s, EGO, refine_tolerance=bad)
             assert exc.value.status == 422 and exc.value.field == "refine_tolerance"

@@ -1,4 +1,5 @@
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -396,17 +397,25 @@ def test_the_plan_being_followed_is_sent_in_the_current_ego_frame():
     env.close()
 
 
-def test_the_post_solvers_plan_is_driven_and_rides_smoother(tiny_model_dir, tmp_path):
+def test_the_post_solvers_plan_is_driven_and_rides_smoother(tiny_model_dir, tiny_baseline, tmp_path):
+    # A copy of the export whose manifest names a post-solver: the loop drives with it by default.
+    own = tmp_path / "own"
+    shutil.copytree(tiny_model_dir, own)
+    manifest = json.loads((own / "manifest.json").read_text())
+    (own / "manifest.json").write_text(json.dumps({**manifest, "post_solver": {"refine_tolerance": 1.0}}))
     jerk = {}
-    for tol in (0.0, 1.0):
+    for model_dir, tol in ((tiny_model_dir, 0.0), (tiny_model_dir, 1.0), (own, None)):
         out = tmp_path / f"cl-refine-{tol}.json"
-        argv = ["closed-loop", "--model-dir", str(tiny_model_dir), "--policies", "vadv2", "--episodes", "2"]
-        argv += ["--duration", "8", "--workers", "1", "--env", "highway-2lane", "--refine", str(tol)]
+        argv = ["closed-loop", "--model-dir", str(model_dir), "--baseline", str(tiny_baseline)]
+        argv += ["--policies", "vadv2,deterministic", "--episodes", "2", "--duration", "8", "--workers", "1"]
+        argv += ["--env", "highway-2lane", *(["--refine", str(tol)] if tol is not None else [])]
         assert evaluate([*argv, "--out", str(out)]) == 0
         report = json.loads(out.read_text())
-        assert report["refine_tolerance"] == tol
-        assert ("post-solver" in out.with_suffix(".md").read_text().splitlines()[0]) == (tol > 0)
-        jerk[tol] = report["policies"]["vadv2"]["mean_abs_jerk"]
+        assert report["refine_tolerance"] == (1.0 if tol is None else tol)
+        assert ("post-solver" in out.with_suffix(".md").read_text().splitlines()[0]) == (tol != 0)
+        jerk[tol] = {p: report["policies"][p]["mean_abs_jerk"] for p in ("vadv2", "deterministic")}
+    assert jerk[None] == jerk[1.0]  # the model's own tolerance, for both learned planners
     # The tiny model's plans jump between unrelated entries; eased in from the car's motion, the
-    # ride is far smoother.
-    assert jerk[1.0] < 0.6 * jerk[0.0]
+    # ride is far smoother. The baseline is refined the same way, so an A/B compares like with like.
+    assert jerk[1.0]["vadv2"] < 0.6 * jerk[0.0]["vadv2"]
+    assert jerk[1.0]["deterministic"] < jerk[0.0]["deterministic"]

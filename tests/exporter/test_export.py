@@ -149,6 +149,10 @@ def test_bad_inputs_give_one_line_and_nonzero_exit(tmp_path, capsys, tiny_checkp
     assert export_main([str(tiny_checkpoint), "--out", str(tmp_path), "--version", "7"]) == 0
     assert export_main([str(tiny_checkpoint), "--out", str(tmp_path), "--version", "7"]) == 2
     assert "already exists" in capsys.readouterr().err
+    for bad in ("0.005", "11", "nan"):  # a tolerance the service could not refine with
+        with pytest.raises(SystemExit):
+            export_main([str(tiny_checkpoint), "--out", str(tmp_path), "--refine-tolerance", bad])
+    assert "--refine-tolerance" in capsys.readouterr().err
 
 
 def test_int8_is_written_only_where_it_passes_the_gate(tiny_checkpoint, tiny_data, tmp_path):
@@ -166,14 +170,15 @@ def test_int8_is_written_only_where_it_passes_the_gate(tiny_checkpoint, tiny_dat
                     "--parity-samples",
                     "32",
                 ],
-                *["--threshold", "0.05", "--conflict-threshold", "0.1"],
+                *["--threshold", "0.05", "--conflict-threshold", "0.1", "--refine-tolerance", "1.5"],
             ]
         )
         == 0
     )
     manifest = Manifest.load(tmp_path / "vadv2" / "1")
-    # The model's switching rule, for the service; parity counts flipped decisions at it.
+    # The model's switching rule and post-solver, for the service; parity counts flipped decisions at the rule.
     assert (manifest.switching.confidence_threshold, manifest.switching.conflict_threshold) == (0.05, 0.1)
+    assert manifest.post_solver.refine_tolerance == 1.5
     fp32 = manifest.parity.planner_fp32
     assert fp32.threshold == 0.05 and fp32.conflict_threshold == 0.1
     assert fp32.conflict_decision_flips == 0 and fp32.delta_conflict_mass_p99 < 1e-4

@@ -13,11 +13,12 @@ from dataclasses import replace
 import numpy as np
 import pytest
 from PIL import Image
+from pydantic import ValidationError
 from vadv2_client.codec import to_base64, write_safetensors
 
 from vadv2.contract.config import tiny_config
 from vadv2.contract.features import FeatureSpec, InputError
-from vadv2.contract.manifest import Manifest, Switching
+from vadv2.contract.manifest import Manifest, PostSolver, Switching
 from vadv2.service.decoding import SAFETENSORS, decode_plan_body
 from vadv2.service.engine import ModelInfo
 from vadv2.service.lineup import Lineup
@@ -418,6 +419,23 @@ def test_encode_refines_the_top1_from_the_ego_state_when_asked(info, settings):
     # The ranking, the confidence and the decision stay the model's.
     assert [t.index for t in resp.trajectories] == [t.index for t in plain.trajectories]
     assert resp.confidence == plain.confidence and resp.decision == plain.decision
+
+
+def test_the_models_own_post_solver_refines_unless_the_request_says_otherwise(info, settings):
+    own = Manifest.model_construct(
+        name="tiny",
+        version="8",
+        checksum="c0ffee",
+        config=CONFIG,
+        post_solver=PostSolver(refine_tolerance=2.0),
+    )
+    info8 = replace(info, manifest=own)
+    assert scene_job(info8, settings).refine_tolerance == 2.0
+    assert scene_job(info8, settings, refine_tolerance=0.5).refine_tolerance == 0.5
+    assert scene_job(info8, settings, refine_tolerance=0).refine_tolerance == 0  # 0: the entry as it is
+    assert scene_job(info, settings).refine_tolerance == 0  # an export that names none: only when asked
+    with pytest.raises(ValidationError, match="must be 0 .no refinement. or between 0.01 and 10 m"):
+        scene_job(info8, settings, refine_tolerance=0.005)
 
 
 def test_decode_refuses_refinement_for_a_model_without_the_motion_fields(info, settings):

@@ -143,6 +143,7 @@ def test_rule_filter_ranks_only_trajectories_clear_of_the_predicted_scene(live_s
     assert mass == pytest.approx(float(probs[likely][conflict[likely]].sum()), abs=1e-6)
     # The tiny export names no rule, so it has the old global one; GET /model says which rule applies.
     assert info["switching"] == {"confidence_threshold": 0.2, "conflict_threshold": 1.0}
+    assert info["post_solver"] == {"refine_tolerance": 0.0}  # and no post-solver unless asked
     assert plain["decision"]["conflict_threshold"] == 1.0 and plain["decision"]["threshold"] == 0.2
     asked = post(live_server, {**body, "conflict_threshold": 0.25}).json()
     assert asked["decision"]["conflict_threshold"] == 0.25 and asked["confidence"] == plain["confidence"]

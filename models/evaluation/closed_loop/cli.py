@@ -15,7 +15,7 @@ from pathlib import Path
 from vadv2_client.errors import PlannerError
 
 from vadv2.contract.config import VADv2Config
-from vadv2.contract.manifest import Switching
+from vadv2.contract.manifest import PostSolver, Switching
 from vadv2.models.data.highway import LOOP_KEYS, UNSUPPORTED_ENVS, make_env
 
 from .episode import POLICIES, SEED_BASE, LoopSettings, PlannerSource, episode_job, run_episode
@@ -63,7 +63,7 @@ def run(args) -> int:
         print(f"vadv2-eval: error: --gif-episode must be below --episodes ({args.episodes})", file=sys.stderr)
         return 2
     try:
-        config, rule = _model_config(args)
+        config, rule, post_solver = _model_config(args)
     except (ValueError, OSError) as exc:  # a bad model directory, or no server at --url
         print(f"vadv2-eval: error: {exc}", file=sys.stderr)
         return 2
@@ -71,6 +71,7 @@ def run(args) -> int:
     conflict_threshold = (
         rule.conflict_threshold if args.conflict_threshold is None else args.conflict_threshold
     )
+    refine = post_solver.refine_tolerance if args.refine is None else args.refine
     deterministic = "deterministic" in policies or (args.gif and args.gif_policy == "deterministic")
     if deterministic and not args.baseline:
         print("vadv2-eval: error: the deterministic policy needs --baseline CHECKPOINT", file=sys.stderr)
@@ -118,7 +119,7 @@ def run(args) -> int:
         args.plan_hz,
         args.consistency,
         conflict_threshold,
-        args.refine,
+        refine,
     )
     base = SEED_BASE[args.split] if args.seed is None else args.seed
     seeds = [(scenes[i % len(scenes)], base + i) for i in range(args.episodes)]
@@ -170,7 +171,7 @@ def run(args) -> int:
         "duration_s": args.duration,
         "plan_hz": args.plan_hz,
         "consistency_weight": args.consistency,
-        "refine_tolerance": args.refine,
+        "refine_tolerance": refine,
         "conflict_threshold": conflict_threshold,
         "planner": str(source),
         "baseline": args.baseline,
@@ -211,16 +212,18 @@ def settings_for_gif(settings: LoopSettings) -> LoopSettings:
     return replace(settings, env_config={**settings.env_config, **GIF_VIEW})
 
 
-def _model_config(args) -> tuple[VADv2Config, Switching]:
-    """The sensor layout the planner expects and the switching rule it is served with, from the
-    model it will call."""
+def _model_config(args) -> tuple[VADv2Config, Switching, PostSolver]:
+    """The sensor layout the planner expects, the switching rule it is served with and its
+    post-solver, from the model it will call."""
     if args.url:
         from vadv2_client import PlannerClient
 
         try:
             with PlannerClient(args.url) as client:
                 info = client.model_info()
-            return VADv2Config.from_dict(info["config"]), Switching(**info["switching"])
+            # A server from before the post-solver was recorded refines only when asked.
+            post_solver = PostSolver(**info.get("post_solver", {}))
+            return VADv2Config.from_dict(info["config"]), Switching(**info["switching"]), post_solver
         except Exception as exc:  # the network boundary: refused, timed out, not a vadv2-serve
             raise ValueError(f"{args.url}: {exc}") from None
     from vadv2.contract.manifest import Manifest, ManifestError
@@ -233,7 +236,7 @@ def _model_config(args) -> tuple[VADv2Config, Switching]:
     except ManifestError as exc:
         raise ValueError(str(exc)) from None
     # The in-process service reads the same VADV2_* settings as a server would.
-    return manifest.config, switching(manifest.switching, Settings(model_dir=model_dir))
+    return manifest.config, switching(manifest.switching, Settings(model_dir=model_dir)), manifest.post_solver
 
 
 def _shadow_summary(url: str) -> dict | None:

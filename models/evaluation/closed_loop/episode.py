@@ -96,7 +96,7 @@ class LoopSettings:
     plan_hz: int = 2
     consistency: float = 0.0  # the learned planner's consistency_weight (per metre); 0: off
     conflict_threshold: float = 1.0  # vadv2-switch also falls back above this conflict mass; 1: never
-    refine: float = 0.0  # the learned planner's refine_tolerance (m): drive its post-solver's plan; 0: off
+    refine: float = 0.0  # the learned planners' refine_tolerance (m): drive the post-solver's plan; 0: off
 
 
 _PLANNERS: dict[tuple, object] = {}
@@ -183,15 +183,19 @@ def run_episode(
             start = time.perf_counter()
             switching = policy == "vadv2-switch"
             # Only vadv2-switch falls back: the others drive top-1 whatever the confidence says.
-            options = (
-                {}
-                if policy == "deterministic"
-                else {
-                    "conflict_threshold": settings.conflict_threshold if switching else 1.0,
-                    **_consistency(ego, settings.consistency),
-                    **({"refine_tolerance": settings.refine} if settings.refine > 0 else {}),
-                }
-            )
+            # The baseline is refined as VADv2 is; it has no conflict head and no consistency term.
+            # The tolerance is always sent: 0 turns off a model's own post-solver.
+            options = {
+                "refine_tolerance": settings.refine,
+                **(
+                    {}
+                    if policy == "deterministic"
+                    else {
+                        "conflict_threshold": settings.conflict_threshold if switching else 1.0,
+                        **_consistency(ego, settings.consistency),
+                    }
+                ),
+            }
             plan = planner.plan(
                 sensor_stack(frames, config.image_history, stride),
                 hw.ego_state(ego),

@@ -12,10 +12,17 @@ from vadv2_client import Confidence, Plan
 TOP_K = 5
 
 
-def local_plan(trajectories: np.ndarray, probabilities: np.ndarray, source: str, dt: float) -> Plan:
+def local_plan(
+    trajectories: np.ndarray,
+    probabilities: np.ndarray,
+    source: str,
+    dt: float,
+    refined: np.ndarray | None = None,
+) -> Plan:
     """A `Plan` made in this process without the service (the oracle, DART, the deterministic
-    checkpoint): trajectories (K, T, 2) ranked, probabilities (K,). It always drives (these
-    sources have no switching), and its confidence is its top-1 probability."""
+    checkpoint): trajectories (K, T, 2) ranked, probabilities (K,), the refined top-1 (T, 2) where
+    the post-solver ran. It always drives (these sources have no switching), and its confidence is
+    its top-1 probability."""
     p = np.asarray(probabilities, np.float32)
     margin = float(p[0] - p[1]) if len(p) > 1 else float(p[0])
     return Plan(
@@ -31,6 +38,7 @@ def local_plan(trajectories: np.ndarray, probabilities: np.ndarray, source: str,
         reason=source,
         model={"name": source},
         timings={},
+        refined=refined,
     )
 
 
@@ -112,8 +120,14 @@ class CheckpointPlanner:
         self.model = load_checkpoint(checkpoint, planner="deterministic")[0].float().eval()
         self.spec = FeatureSpec.from_config(self.model.config)
 
-    def plan(self, images, ego_state, navi, threshold: float, rule_filter: bool) -> Plan:
+    def plan(
+        self, images, ego_state, navi, threshold: float, rule_filter: bool, refine_tolerance=None
+    ) -> Plan:
+        """refine_tolerance (m): refine the top-1 with the service's post-solver, as VADv2's is (0 or
+        None: not)."""
         import torch
+
+        from vadv2.contract.post_solver import refine_from_state
 
         if rule_filter:
             raise ValueError("the rule filter runs in the service: use --model-dir or --url for vadv2-filter")
@@ -121,4 +135,10 @@ class CheckpointPlanner:
         trajs, probs = self.model.plan(
             *(torch.from_numpy(f[k]) for k in ("images", "navi", "ego_state")), top_k=TOP_K
         )
-        return local_plan(trajs[0].numpy(), probs[0].numpy(), "checkpoint", self.model.config.dt)
+        trajs, dt = trajs[0].numpy(), self.model.config.dt
+        refined = (
+            None
+            if not refine_tolerance
+            else refine_from_state(trajs[0], dt, ego_state, self.spec.ego_state_fields, refine_tolerance)
+        )
+        return local_plan(trajs, probs[0].numpy(), "checkpoint", dt, refined)

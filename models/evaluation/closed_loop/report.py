@@ -99,7 +99,7 @@ def markdown(report: dict) -> str:
     if report.get("consistency_weight"):
         options.append(f"consistency weight {report['consistency_weight']:g} per metre")
     if report.get("refine_tolerance"):
-        options.append(f"the post-solver's refined plan driven (tolerance {report['refine_tolerance']:g} m)")
+        options.append(f"the post-solver's refined plans driven (tolerance {report['refine_tolerance']:g} m)")
     lines = [
         ", ".join(options) + ".",
         "",
