@@ -23,6 +23,7 @@ from pydantic import (
     Field,
     Strict,
     Tag,
+    WithJsonSchema,
     field_validator,
 )
 
@@ -35,6 +36,15 @@ MAX_INPUT_ABS = 1e4  # scene tokens and ego state: layer-normalised features and
 MAX_COORD_M = 1000.0  # candidate trajectory coordinates
 REQUEST_ID_MAX = 128  # characters, the body's request_id and the X-Request-ID header alike
 MAX_CONSISTENCY_WEIGHT = 100.0  # per metre: beyond it every plan but the previous one is ruled out
+
+# The post-solver's tolerance is 0 (off) or within its range: two intervals, which ge/le cannot state.
+REFINE_TOLERANCE_SCHEMA = {
+    "anyOf": [
+        {"type": "number", "enum": [0]},
+        {"type": "number", "minimum": MIN_TOLERANCE_M, "maximum": MAX_TOLERANCE_M},
+        {"type": "null"},
+    ]
+}
 
 # Strict: a JSON number (int or float), never a bool or a numeric string; an integer literal too
 # large for a float is refused as "not a valid number" instead of overflowing later.
@@ -115,10 +125,8 @@ class PlanOptions(Request):
         description="per metre: rank by p * exp(-weight * d), d the mean distance to previous_plan at its times "
         "(0 or absent: by p alone); probabilities and the confidence stay the model's",
     )
-    refine_tolerance: Number | None = Field(
+    refine_tolerance: Annotated[Number | None, WithJsonSchema(REFINE_TOLERANCE_SCHEMA)] = Field(
         None,
-        ge=0,
-        le=MAX_TOLERANCE_M,
         description="metres: also return `refined`, the top-1 trajectory after the post-solver: the least-jerk "
         "motion from ego_state's speed and acceleration near the top-1's waypoints, where this distance from "
         f"a waypoint costs as much as 1 m/s^3 of jerk held for a second; 0 or {MIN_TOLERANCE_M:g} to "
@@ -284,8 +292,8 @@ class PlanResponse(BaseModel):
     timings: Timings
     refined: list[Waypoint] | None = Field(
         None,
-        description="the top-1 trajectory after the post-solver, at the same times, when refine_tolerance was "
-        "given: what to drive where the decision is learned",
+        description="the top-1 trajectory after the post-solver, at the same times, where a refine_tolerance "
+        "applies (the request's, else the model's): what to drive where the decision is learned",
     )
     distribution: list[float] | None = Field(
         None, description="probability per vocabulary entry, when asked for"

@@ -1,6 +1,6 @@
 """Serving overhead at concurrency 1, with the server and the load generator on a core each.
 
-    python clients/benchmarks/overhead.py [--model-dir service/model_repository/vadv2/8] \
+    python clients/benchmarks/overhead.py [--model-dir service/model_repository/vadv2/9] \
         [--planner-variant fp32] [--duration 10] [--turns 5] [--out runs/overhead.json]
 
 serving.py's concurrency-1 figures run the load generator on the cores of the server and of

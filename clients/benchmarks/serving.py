@@ -1,6 +1,6 @@
 """Serving benchmark: the default model served four ways and loaded identically.
 
-    python clients/benchmarks/serving.py --model-dir service/model_repository/vadv2/8 \
+    python clients/benchmarks/serving.py --model-dir service/model_repository/vadv2/9 \
         --checkpoint models/default/vadv2.pt [--planner-variant int8_rerank] --out runs/serving.json
 
 (1) vadv2-serve, with the binary (safetensors) encoded-scene body and with the JSON base64 body,

@@ -56,7 +56,7 @@ class Plan:
     distribution: np.ndarray | None = None
     rule_filter: dict | None = None  # {"dropped", "kept", "all_conflicting"} when asked for
     conflict_threshold: float | None = None  # image requests: the conflict mass above which it falls back
-    refined: np.ndarray | None = None  # (T, 2): the top-1 after the server's post-solver, when asked for
+    refined: np.ndarray | None = None  # (T, 2): the top-1 after the server's post-solver, where it ran
     raw: dict = field(default_factory=dict, repr=False)
 
     @property
@@ -64,7 +64,7 @@ class Plan:
         return self.decision == "learned"
 
     def learned_trajectory(self) -> np.ndarray | None:
-        """The trajectory (T, 2) to drive: the refined top-1 where refine_tolerance was asked for, else
+        """The trajectory (T, 2) to drive: the refined top-1 where the post-solver ran, else
         the top-1; None when the server says fall back to the rule-based planner."""
         if not self.use_learned:
             return None
@@ -159,7 +159,7 @@ def build_plan_body(
     previous_plan: (M, 3) rows of (t s from now, x, y) in the current ego frame, the plan being
     driven; with consistency_weight (per metre) the server prefers trajectories close to it.
     refine_tolerance (m): the answer's `refined` is the top-1 after the server's post-solver,
-    smoothed from ego_state's speed and acceleration.
+    smoothed from ego_state's speed and acceleration; None: the model's own tolerance; 0: none.
     model_version: a served version (GET /model lists them); None: the newest serving one."""
     options = {
         "top_k": top_k,
