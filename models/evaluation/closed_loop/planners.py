@@ -9,6 +9,8 @@ from pathlib import Path
 import numpy as np
 from vadv2_client import Confidence, Plan
 
+from vadv2.contract.post_solver import refine_from_state
+
 TOP_K = 5
 
 
@@ -126,8 +128,6 @@ class CheckpointPlanner:
         """refine_tolerance (m): refine the top-1 with the service's post-solver, as VADv2's is (0 or
         None: not)."""
         import torch
-
-        from vadv2.contract.post_solver import refine_from_state
 
         if rule_filter:
             raise ValueError("the rule filter runs in the service: use --model-dir or --url for vadv2-filter")
