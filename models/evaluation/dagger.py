@@ -4,7 +4,8 @@ Demonstrations only hold states on the expert's own path, so a planner that drif
 off-centre or off-heading has never seen the way back. Here a driver other than the expert moves
 the car through the closed loop (`closed_loop.episode.run_episode`):
 
-    vadv2   the current learned planner's top-1 (DAgger: its own mistakes are what it must learn)
+    vadv2   the current learned planner's top-1, refined by its export's post-solver as served
+            (DAgger: its own mistakes are what it must learn)
     dart    the oracle with perturbations (DART: cheaper, no model in the loop)
 
 and every state it visits is labelled with the oracle's plan from that state
@@ -64,15 +65,27 @@ def collect_episode(
 
 
 def collect_for_data(
-    driver: str, planner_dir: str | None, scene: str, seed: int, config: VADv2Config, duration: float
+    driver: str,
+    planner_dir: str | None,
+    refine_tolerance: float,
+    scene: str,
+    seed: int,
+    config: VADv2Config,
+    duration: float,
 ) -> dict | None:
-    """`collect_episode` in the shape `vadv2-data`'s workers call (one planner thread each)."""
+    """`collect_episode` in the shape `vadv2-data`'s workers call (one planner thread each); the
+    planner drives its post-solver's plan at `refine_tolerance` (0: its top-1 as ranked)."""
     return collect_episode(
         driver,
         scene,
         seed,
         LoopSettings(
-            duration, {}, PlannerSource(model_dir=Path(planner_dir)) if planner_dir else None, None, 1
+            duration,
+            {},
+            PlannerSource(model_dir=Path(planner_dir)) if planner_dir else None,
+            None,
+            1,
+            refine=refine_tolerance,
         ),
         config,
     )

@@ -19,8 +19,8 @@ from .dagger import collect_for_data
 
 
 def _recovery(driver: str):
-    def make(args: argparse.Namespace) -> tuple[generate.Collect, str | None]:
-        planner_dir = None
+    def make(args: argparse.Namespace) -> generate.Driving:
+        planner_dir, tolerance = None, 0.0
         if driver == "vadv2":
             from vadv2.contract.config import VADv2Config, tiny_config
             from vadv2.service.engine import ModelDirError, load_manifest
@@ -28,7 +28,10 @@ def _recovery(driver: str):
 
             planner_dir = str(args.planner_dir or default_model_dir())
             # ModelDirError here, not from every worker; a sensor of another size too.
-            served = load_manifest(Path(planner_dir)).manifest.config
+            manifest = load_manifest(Path(planner_dir)).manifest
+            served = manifest.config
+            # DAgger visits the states the planner visits as it is served: with its post-solver.
+            tolerance = manifest.post_solver.refine_tolerance
             config = tiny_config() if args.tiny else VADv2Config()
             sensor = ("image_history", "image_height", "image_width")
             if [getattr(served, k) for k in sensor] != [getattr(config, k) for k in sensor]:
@@ -37,7 +40,9 @@ def _recovery(driver: str):
                     f"this data is {config.image_history} x {config.image_height}x{config.image_width}"
                     f"{' (--tiny)' if args.tiny else ''}: export a model of the same sensor"
                 )
-        return functools.partial(collect_for_data, driver, planner_dir), planner_dir
+        return generate.Driving(
+            functools.partial(collect_for_data, driver, planner_dir, tolerance), planner_dir, tolerance
+        )
 
     return make
 

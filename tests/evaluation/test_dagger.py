@@ -1,4 +1,5 @@
 import json
+import shutil
 
 import numpy as np
 
@@ -55,6 +56,32 @@ def test_a_dagger_round_adds_oracle_labelled_samples_from_visited_states(tiny_da
     np.testing.assert_array_equal(
         both.images(np.array([len(demos)]), 2)[0], rounds.images(np.array([0]), 2)[0]
     )
+
+
+def test_the_dagger_driver_drives_as_its_export_is_served(tiny_model_dir, tmp_path):
+    """An export whose manifest names a post-solver drives its refined plans while it collects, so
+    the states visited are the served planner's; the data's manifest says so."""
+    own = tmp_path / "own"
+    shutil.copytree(tiny_model_dir, own)
+    manifest = json.loads((own / "manifest.json").read_text())
+    (own / "manifest.json").write_text(json.dumps({**manifest, "post_solver": {"refine_tolerance": 1.0}}))
+    states = {}
+    for planner in (tiny_model_dir, own):
+        out = tmp_path / f"dagger-{planner.name}"
+        argv = ["--out", str(out), "--tiny", "--driver", "vadv2", "--planner-dir", str(planner)]
+        argv += ["--train-episodes", "1", "--val-episodes", "0", "--test-episodes", "0", "--duration", "6"]
+        assert generate([*argv, "--scenes", "highway-2lane", "--workers", "1"]) == 0
+        states[json.loads((out / "manifest.json").read_text())["refine_tolerance"]] = load_split(
+            out, "train"
+        ).arrays["ego_state"]
+        # Resuming the folder with another driving is refused, not mixed into one data set.
+        if planner == own:
+            other = ["--out", str(out), "--tiny", "--driver", "vadv2", "--planner-dir", str(tiny_model_dir)]
+            assert generate([*other, *argv[7:], "--scenes", "highway-2lane", "--workers", "1"]) == 2
+    assert set(states) == {0.0, 1.0}
+    # The same seed, another ride: the refined plans visit other speeds and accelerations.
+    n = min(len(states[0.0]), len(states[1.0]))
+    assert not np.allclose(states[0.0][:n], states[1.0][:n])
 
 
 def test_dart_labels_every_visited_state(tmp_path):

@@ -18,6 +18,7 @@ import subprocess
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
 from collections.abc import Callable, Mapping
 from pathlib import Path
 
@@ -34,7 +35,20 @@ SHARD_EPISODES = 10
 # One episode -> its sample arrays (None: nothing usable). Module-level functions (or partials of
 # them), so worker processes can unpickle them.
 Collect = Callable[[str, int, "VADv2Config", float], "dict | None"]
-Driver = Callable[[argparse.Namespace], "tuple[Collect, str | None]"]
+
+
+@dataclass(frozen=True)
+class Driving:
+    """Who drives the episodes, as the manifest records it: what collects one episode, the exported
+    planner in the loop (None: no learned planner drives) and the post-solver tolerance it drives
+    with (m; 0: its plans as ranked)."""
+
+    collect: Collect
+    planner_dir: str | None = None
+    refine_tolerance: float = 0.0
+
+
+Driver = Callable[[argparse.Namespace], Driving]
 
 
 def split_seeds(split: str, episodes: int, offset: int = 0) -> list[int]:
@@ -153,13 +167,13 @@ def source_commit(path: Path) -> str | None:
     return head + ("+dirty" if dirty else "")
 
 
-def expert_driver(args: argparse.Namespace) -> tuple[Collect, str | None]:
-    return run_episode, None
+def expert_driver(args: argparse.Namespace) -> Driving:
+    return Driving(run_episode)
 
 
 def main(argv: list[str] | None = None, drivers: Mapping[str, Driver] | None = None) -> int:
-    """`drivers` maps --driver choices to what collects one episode (and the planner folder it
-    drives with, recorded in the manifest). This package knows the expert; the recovery drivers
+    """`drivers` maps --driver choices to their `Driving`: what collects one episode, and how any
+    learned planner in the loop drives (recorded in the manifest). This package knows the expert; the recovery drivers
     need a planner in the loop and are added by `vadv2.evaluation.data`, which sits above."""
     drivers = drivers or {"expert": expert_driver}
     parser = argparse.ArgumentParser(
@@ -201,7 +215,8 @@ def main(argv: list[str] | None = None, drivers: Mapping[str, Driver] | None = N
         print(f"vadv2-data: error: unknown scenes {unknown}; choose from {sorted(FAMILIES)}", file=sys.stderr)  # noqa: T201
         return 2
     config = tiny_config() if args.tiny else VADv2Config()
-    collect, planner_dir = drivers[args.driver](args)
+    driving = drivers[args.driver](args)
+    planner_dir = driving.planner_dir
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         print(f"vadv2-data: error: --out {out} is a file, not a folder", file=sys.stderr)  # noqa: T201
@@ -223,8 +238,10 @@ def main(argv: list[str] | None = None, drivers: Mapping[str, Driver] | None = N
     asked = {
         "config": sensor, "scenes": scenes, "driver": args.driver, "seed_offset": args.seed_offset,
         "duration_s": args.duration, "planner_dir": planner_dir, "split_seed_base": SPLIT_SEED_BASE,
+        "refine_tolerance": driving.refine_tolerance,
     }  # fmt: skip
-    made = {k: manifest.get(k) for k in asked}
+    # Data made before the manifest named a tolerance was driven as ranked.
+    made = {k: manifest.get(k, 0.0 if k == "refine_tolerance" else None) for k in asked}
     if manifest["shards"] and made != asked:
         # Resuming keeps the shards already made: with other settings the folder would mix two
         # data sets under one manifest (tiny shards listed as full-size ones).
@@ -246,6 +263,7 @@ def main(argv: list[str] | None = None, drivers: Mapping[str, Driver] | None = N
             "episodes": counts,
             "driver": args.driver,
             "planner_dir": planner_dir,
+            "refine_tolerance": driving.refine_tolerance,
             "seed_offset": args.seed_offset,
         }
     )
@@ -254,7 +272,7 @@ def main(argv: list[str] | None = None, drivers: Mapping[str, Driver] | None = N
     log.info("%d shards (%d already done), %d workers", len(jobs), len(jobs) - len(todo), args.workers)
     start = time.time()
     with ProcessPoolExecutor(args.workers) as pool:
-        futures = {pool.submit(_shard_job, path, eps, config.to_dict(), args.duration, collect): (split, path) for split, path, eps in todo}
+        futures = {pool.submit(_shard_job, path, eps, config.to_dict(), args.duration, driving.collect): (split, path) for split, path, eps in todo}
         for done, fut in enumerate(as_completed(futures), 1):
             split, path = futures[fut]
             result = fut.result()
