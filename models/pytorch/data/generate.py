@@ -17,9 +17,9 @@ import shlex
 import subprocess
 import sys
 import time
+from collections.abc import Callable, Mapping
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
-from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import numpy as np
@@ -173,8 +173,9 @@ def expert_driver(args: argparse.Namespace) -> Driving:
 
 def main(argv: list[str] | None = None, drivers: Mapping[str, Driver] | None = None) -> int:
     """`drivers` maps --driver choices to their `Driving`: what collects one episode, and how any
-    learned planner in the loop drives (recorded in the manifest). This package knows the expert; the recovery drivers
-    need a planner in the loop and are added by `vadv2.evaluation.data`, which sits above."""
+    learned planner in the loop drives (recorded in the manifest). This package knows the expert;
+    the recovery drivers need a planner in the loop and are added by `vadv2.evaluation.data`,
+    which sits above."""
     drivers = drivers or {"expert": expert_driver}
     parser = argparse.ArgumentParser(
         prog="vadv2-data",
