@@ -65,19 +65,20 @@ def test_the_dagger_driver_drives_as_its_export_is_served(tiny_model_dir, tmp_pa
     shutil.copytree(tiny_model_dir, own)
     manifest = json.loads((own / "manifest.json").read_text())
     (own / "manifest.json").write_text(json.dumps({**manifest, "post_solver": {"refine_tolerance": 1.0}}))
+
+    def collect(planner, out):
+        argv = ["--out", str(out), "--tiny", "--driver", "vadv2", "--planner-dir", str(planner)]
+        argv += ["--train-episodes", "1", "--val-episodes", "0", "--test-episodes", "0", "--duration", "6"]
+        return generate([*argv, "--scenes", "highway-2lane", "--workers", "1"])
+
     states = {}
     for planner in (tiny_model_dir, own):
         out = tmp_path / f"dagger-{planner.name}"
-        argv = ["--out", str(out), "--tiny", "--driver", "vadv2", "--planner-dir", str(planner)]
-        argv += ["--train-episodes", "1", "--val-episodes", "0", "--test-episodes", "0", "--duration", "6"]
-        assert generate([*argv, "--scenes", "highway-2lane", "--workers", "1"]) == 0
-        states[json.loads((out / "manifest.json").read_text())["refine_tolerance"]] = load_split(
-            out, "train"
-        ).arrays["ego_state"]
-        # Resuming the folder with another driving is refused, not mixed into one data set.
-        if planner == own:
-            other = ["--out", str(out), "--tiny", "--driver", "vadv2", "--planner-dir", str(tiny_model_dir)]
-            assert generate([*other, *argv[7:], "--scenes", "highway-2lane", "--workers", "1"]) == 2
+        assert collect(planner, out) == 0
+        tolerance = json.loads((out / "manifest.json").read_text())["refine_tolerance"]
+        states[tolerance] = load_split(out, "train").arrays["ego_state"]
+    # Resuming the folder with another driving is refused, not mixed into one data set.
+    assert collect(tiny_model_dir, tmp_path / f"dagger-{own.name}") == 2
     assert set(states) == {0.0, 1.0}
     # The same seed, another ride: the refined plans visit other speeds and accelerations.
     n = min(len(states[0.0]), len(states[1.0]))

@@ -217,7 +217,6 @@ def main(argv: list[str] | None = None, drivers: Mapping[str, Driver] | None = N
         return 2
     config = tiny_config() if args.tiny else VADv2Config()
     driving = drivers[args.driver](args)
-    planner_dir = driving.planner_dir
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         print(f"vadv2-data: error: --out {out} is a file, not a folder", file=sys.stderr)  # noqa: T201
@@ -238,7 +237,7 @@ def main(argv: list[str] | None = None, drivers: Mapping[str, Driver] | None = N
     manifest = json.loads(manifest_path.read_text()) if manifest_path.exists() else {"shards": {}}
     asked = {
         "config": sensor, "scenes": scenes, "driver": args.driver, "seed_offset": args.seed_offset,
-        "duration_s": args.duration, "planner_dir": planner_dir, "split_seed_base": SPLIT_SEED_BASE,
+        "duration_s": args.duration, "planner_dir": driving.planner_dir, "split_seed_base": SPLIT_SEED_BASE,
         "refine_tolerance": driving.refine_tolerance,
     }  # fmt: skip
     # Data made before the manifest named a tolerance was driven as ranked.
@@ -256,16 +255,9 @@ def main(argv: list[str] | None = None, drivers: Mapping[str, Driver] | None = N
         {
             "command": shlex.join(["vadv2-data", *(sys.argv[1:] if argv is None else argv)]),
             "commit": source_commit(Path(__file__).parent),
-            "planner_commit": source_commit(Path(planner_dir)) if planner_dir else None,
-            "config": sensor,
-            "scenes": scenes,
-            "duration_s": args.duration,
-            "split_seed_base": SPLIT_SEED_BASE,
+            "planner_commit": source_commit(Path(driving.planner_dir)) if driving.planner_dir else None,
             "episodes": counts,
-            "driver": args.driver,
-            "planner_dir": planner_dir,
-            "refine_tolerance": driving.refine_tolerance,
-            "seed_offset": args.seed_offset,
+            **asked,
         }
     )
     manifest_path.write_text(json.dumps(manifest, indent=1))
