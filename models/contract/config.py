@@ -130,6 +130,10 @@ class VADv2Config:
             value = getattr(self, name)
             if not _is_number(value) or not math.isfinite(value) or value <= 0:
                 raise ValueError(f"{name} must be a positive number, got {value!r}")
+        for name in ("conflict_weight", "agent_weight", "map_weight"):
+            value = getattr(self, name)
+            if not _is_number(value) or not math.isfinite(value) or value < 0:
+                raise ValueError(f"{name} must be a number >= 0, got {value!r}")
         for value in self.conflict_headway_s:
             if not _is_number(value) or not math.isfinite(value) or value <= 0:
                 raise ValueError(

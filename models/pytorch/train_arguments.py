@@ -57,6 +57,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "(default: the config's, or --init's checkpoint's)",
     )
     p.add_argument(
+        "--conflict-weight",
+        type=non_negative_number,
+        help="w_c of Eq. 7, the conflict loss's weight against the distribution loss's 1 (default: the "
+        "config's, 1, or --init's checkpoint's)",
+    )
+    p.add_argument(
         "--epochs", type=integer_at_least(1), default=8, help="passes over the training split (default 8)"
     )
     p.add_argument(

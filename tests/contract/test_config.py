@@ -19,6 +19,8 @@ from vadv2.contract.config import VADv2Config, tiny_config
         ({"navi_classes": ()}, "navi_classes"),
         ({"cnn_channels": (32, 0)}, "cnn_channels"),
         ({"train_vocab_subset": -1}, "train_vocab_subset"),
+        ({"conflict_weight": -1.0}, "conflict_weight"),
+        ({"map_weight": float("inf")}, "map_weight"),
     ],
 )
 def test_bad_values_are_refused_naming_the_field(changes, field):

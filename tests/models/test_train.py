@@ -50,12 +50,15 @@ def test_resume_continues_from_last_epoch(tiny_data, tiny_run, tmp_path):
         "16",
         "--train-vocab-subset",
         "24",
+        "--conflict-weight",
+        "2.5",
     ]
     assert train([*args, "--epochs", "1"]) == 0
     assert train([*args, "--epochs", "2", "--resume"]) == 0
     model, provenance = load_checkpoint(tmp_path / "last.pt")
     assert [h["epoch"] for h in provenance["history"]] == [0, 1]
-    assert model.config.train_vocab_subset == 24  # the flag reaches the config the loss uses
+    # the flags reach the config the loss uses
+    assert (model.config.train_vocab_subset, model.config.conflict_weight) == (24, 2.5)
 
 
 def test_init_fine_tunes_from_a_checkpoint(tiny_data, tiny_run, tmp_path):
