@@ -40,6 +40,10 @@ def _is_number(value) -> bool:
     return isinstance(value, Real) and not isinstance(value, bool)
 
 
+def _is_finite(value) -> bool:
+    return _is_number(value) and math.isfinite(value)
+
+
 @dataclass(frozen=True)
 class SceneGroup:
     """One kind of scene token. `size` is the number of tokens the scene encoder emits; the
@@ -128,14 +132,14 @@ class VADv2Config:
             raise ValueError(f"train_vocab_subset must be an integer >= 0, got {self.train_vocab_subset!r}")
         for name in ("dt", "image_scale"):
             value = getattr(self, name)
-            if not _is_number(value) or not math.isfinite(value) or value <= 0:
+            if not _is_finite(value) or value <= 0:
                 raise ValueError(f"{name} must be a positive number, got {value!r}")
         for name in ("conflict_weight", "agent_weight", "map_weight"):
             value = getattr(self, name)
-            if not _is_number(value) or not math.isfinite(value) or value < 0:
+            if not _is_finite(value) or value < 0:
                 raise ValueError(f"{name} must be a number >= 0, got {value!r}")
         for value in self.conflict_headway_s:
-            if not _is_number(value) or not math.isfinite(value) or value <= 0:
+            if not _is_finite(value) or value <= 0:
                 raise ValueError(
                     f"conflict_headway_s must hold positive seconds, got {self.conflict_headway_s!r}"
                 )
