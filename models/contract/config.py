@@ -109,6 +109,10 @@ class VADv2Config:
     # at its own and the agents' velocities, it would touch an agent within any of these times
     # (conflict.closes_too_fast). Empty: the paper's overlap-only labels.
     conflict_headway_s: tuple[float, ...] = ()
+    # m/s^2: besides, a trajectory conflicts when it ends the horizon closing on an agent in its
+    # path faster than braking this hard can absorb in the gap left (conflict.cannot_stop_behind).
+    # 0: off.
+    conflict_brake: float = 0.0
     agent_weight: float = 1.0
     map_weight: float = 1.0
 
@@ -134,7 +138,7 @@ class VADv2Config:
             value = getattr(self, name)
             if not _is_finite(value) or value <= 0:
                 raise ValueError(f"{name} must be a positive number, got {value!r}")
-        for name in ("conflict_weight", "agent_weight", "map_weight"):
+        for name in ("conflict_weight", "agent_weight", "map_weight", "conflict_brake"):
             value = getattr(self, name)
             if not _is_finite(value) or value < 0:
                 raise ValueError(f"{name} must be a number >= 0, got {value!r}")

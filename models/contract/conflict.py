@@ -138,6 +138,45 @@ def closes_too_fast(
     return out
 
 
+def cannot_stop_behind(
+    trajectories: np.ndarray,
+    agent_boxes: np.ndarray,
+    agent_future: np.ndarray,
+    agent_future_valid: np.ndarray,
+    dt: float,
+    brake: float,
+) -> np.ndarray:
+    """(N,) bool: trajectories that end the horizon closing on an agent in their path faster than
+    braking at `brake` m/s^2 can absorb in the gap left, while the agent drives on at its own
+    last velocity (the free gap < closing speed^2 / (2 brake)).
+
+    This is the "too fast for the gap" that a box overlap within the horizon misses: a plan that
+    arrives at 3 s at 20 m/s four metres behind a car doing 10 m/s touches nothing inside the
+    horizon and is unsafe all the same (a Responsibility-Sensitive-Safety distance with a leader
+    that does not brake). "In its path": ahead along the ego's last heading, the boxes overlapping
+    sideways. Shapes as in `collides`; dt is the waypoint spacing in seconds."""
+    out = np.zeros(len(trajectories), dtype=bool)
+    both = agent_future_valid[:, -1] & agent_future_valid[:, -2]  # a last velocity exists
+    if len(agent_boxes) == 0 or not both.any():
+        return out
+    boxes, future = agent_boxes[both], agent_future[both]
+    ego_end = trajectories[:, -1]  # (N, 2)
+    ego_v = (trajectories[:, -1] - trajectories[:, -2]) / dt  # (N, 2)
+    heading = trajectory_headings(trajectories)[:, -1]  # (N,)
+    forward = np.stack([np.cos(heading), np.sin(heading)], -1)  # (N, 2)
+    left = np.stack([-forward[:, 1], forward[:, 0]], -1)  # (N, 2)
+    agent_end = boxes[:, :2] + future[:, -1]  # (A, 2)
+    agent_v = (future[:, -1] - future[:, -2]) / dt  # (A, 2)
+    d = agent_end[None] - ego_end[:, None]  # (N, A, 2)
+    along = (d * forward[:, None]).sum(-1)  # (N, A)
+    side = (d * left[:, None]).sum(-1)  # (N, A)
+    gap = along - (EGO_LENGTH + boxes[:, 2]) / 2  # (N, A) bumper to bumper
+    closing = ((ego_v[:, None] - agent_v[None]) * forward[:, None]).sum(-1)  # (N, A) m/s
+    in_path = (along > 0) & (np.abs(side) < (EGO_WIDTH + boxes[:, 3]) / 2)
+    short = (closing > 0) & (gap < closing**2 / (2 * brake))
+    return (in_path & short).any(axis=1)
+
+
 def off_road(trajectories: np.ndarray, centrelines: np.ndarray, reach: float) -> np.ndarray:
     """(N, T, 2) trajectories vs lane centrelines (L, P, 2) -> (N,) bool, True if any waypoint
     is more than LANE_HALF_WIDTH from every lane, highway-env's own on-road rule.
@@ -171,13 +210,17 @@ def conflict_labels(
     reach: float,
     dt: float = 0.5,
     headway: tuple[float, ...] = (),
+    brake: float = 0.0,
 ) -> np.ndarray:
     """One sample's labels: (N,) bool over the vocabulary (collision or off-road; with
-    `headway`, also closing on an agent too fast, `closes_too_fast` at waypoints `dt` apart)."""
+    `headway`, also closing on an agent too fast, `closes_too_fast`; with `brake` > 0, also
+    ending the horizon too fast for the gap, `cannot_stop_behind`; waypoints `dt` apart)."""
     agents = agent_boxes[agent_valid], agent_future[agent_valid], agent_future_valid[agent_valid]
     hit = collides(vocabulary, *agents)
     if headway:
         hit |= closes_too_fast(vocabulary, *agents, dt, headway)
+    if brake > 0:
+        hit |= cannot_stop_behind(vocabulary, *agents, dt, brake)
     lanes = map_points[map_valid & (map_classes == 0)]
     return hit | off_road(vocabulary, lanes, reach)
 

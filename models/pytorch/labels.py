@@ -64,12 +64,16 @@ def prepare_vocabulary(args, config: VADv2Config, train: DemoSplit, out: Path) -
 def prepare_labels(
     split: DemoSplit, vocab: np.ndarray, config: VADv2Config, path: Path, workers: int
 ) -> dict[str, np.ndarray]:
-    # Headway labels also depend on the waypoint spacing and the lane-change rule.
+    # Headway labels also depend on the waypoint spacing and the lane-change rule, stopping-gap
+    # labels on the spacing. Without either, the key is the one overlap-only labels always had.
     headway = (
         np.asarray([*config.conflict_headway_s, config.dt, LANE_CHANGE_Y], np.float64).tobytes()
         if config.conflict_headway_s
         else b""
     )
+    if config.conflict_brake > 0:
+        headway += np.asarray([config.conflict_brake, config.dt], np.float64).tobytes() + b"brake"
+
     # The deterministic planner's regression loss never reads conflicts: it skips labelling them.
     conflicts = config.planner == "probabilistic"
     key = hashlib.sha256(
@@ -80,7 +84,9 @@ def prepare_labels(
             if str(cached["key"]) == key:
                 return {k: cached[k] for k in ("target_index", "conflict_bits")}
     start = time.perf_counter()
-    labels = compute_labels(split, vocab, workers, config.dt, config.conflict_headway_s, conflicts)
+    labels = compute_labels(
+        split, vocab, workers, config.dt, config.conflict_headway_s, config.conflict_brake, conflicts
+    )
     np.savez(path, key=key, **labels)
     what = "conflict labels" if conflicts else "best matches (no conflicts: deterministic planner)"
     log.info("%s for %d samples in %.0f s -> %s", what, len(split), time.perf_counter() - start, path)

@@ -146,6 +146,7 @@ def build_config(args, out: Path) -> tuple[VADv2Config, VADv2 | None]:
         "train_vocab_subset": args.train_vocab_subset,
         "token_encoding": args.token_encoding,
         "conflict_headway_s": args.conflict_headway,
+        "conflict_brake": args.conflict_brake,
         "conflict_weight": args.conflict_weight,
     }
     config = config.replace(planner=args.planner, **{k: v for k, v in overrides.items() if v is not None})

@@ -57,6 +57,14 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "(default: the config's, or --init's checkpoint's)",
     )
     p.add_argument(
+        "--conflict-brake",
+        type=non_negative_number,
+        metavar="M_PER_S2",
+        help="a trajectory that ends the horizon closing on a car in its path faster than braking this hard "
+        "absorbs in the gap left is a conflict too (too fast for the gap); 0 for off "
+        "(default: the config's 0, or --init's checkpoint's)",
+    )
+    p.add_argument(
         "--conflict-weight",
         type=non_negative_number,
         help="w_c of Eq. 7, the conflict loss's weight against the distribution loss's 1 (default: the "

@@ -21,6 +21,7 @@ from vadv2.contract.config import VADv2Config, tiny_config
         ({"train_vocab_subset": -1}, "train_vocab_subset"),
         ({"conflict_weight": -1.0}, "conflict_weight"),
         ({"map_weight": float("inf")}, "map_weight"),
+        ({"conflict_brake": -4.0}, "conflict_brake"),
     ],
 )
 def test_bad_values_are_refused_naming_the_field(changes, field):

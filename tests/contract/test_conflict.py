@@ -2,6 +2,7 @@ import numpy as np
 
 from vadv2.contract.conflict import (
     MAP_AHEAD,
+    cannot_stop_behind,
     closes_too_fast,
     collides,
     conflict_labels,
@@ -51,6 +52,35 @@ def test_a_gap_in_the_next_lane_is_too_small_when_its_follower_closes_it():
     # The same follower in our own lane is its driver's to avoid, as in NAVSIM's TTC.
     behind = moving(-20.0, 0.0, 24.0)
     assert not closes_too_fast(keep[None], *behind, dt=0.5).any()
+
+
+def test_ending_the_horizon_too_fast_for_the_gap_is_a_conflict_though_no_box_touches():
+    fast, calm = straight(20.0), straight(12.0)
+    trajs = np.stack([fast, calm])
+    # 46 m ahead at 10 m/s: at 3 s the fast plan is 11 m behind it, closing at 10 m/s.
+    slower_ahead = moving(46.0, 0.0, 10.0)
+    assert not collides(trajs, *slower_ahead).any()
+    assert not closes_too_fast(trajs, *slower_ahead, dt=0.5).any()  # 1 s at 10 m/s still leaves the gap
+    # Braking at 4 m/s^2 needs 12.5 m to shed 10 m/s; at 12 m/s^2 the 11 m left are enough.
+    assert cannot_stop_behind(trajs, *slower_ahead, dt=0.5, brake=4.0).tolist() == [True, False]
+    assert not cannot_stop_behind(trajs, *slower_ahead, dt=0.5, brake=12.0).any()
+    # The same car one lane over, or one the ego is not closing on, is no conflict.
+    assert not cannot_stop_behind(trajs, *moving(46.0, 4.0, 10.0), dt=0.5, brake=4.0).any()
+    assert not cannot_stop_behind(trajs, *moving(45.0, 0.0, 25.0), dt=0.5, brake=4.0).any()
+    # A future whose last step is not recorded gives no velocity to judge by.
+    boxes, future, valid = slower_ahead
+    valid = valid.copy()
+    valid[0, -1] = False
+    assert not cannot_stop_behind(trajs, boxes, future, valid, dt=0.5, brake=4.0).any()
+
+
+def test_conflict_labels_add_the_stopping_gap_only_when_asked():
+    trajs = np.stack([straight(20.0), straight(12.0)])
+    boxes, future, valid = moving(46.0, 0.0, 10.0)
+    no_map = np.zeros((0, 10, 2), np.float32), np.zeros(0, int), np.zeros(0, bool)
+    args = (trajs, boxes, future, valid, np.ones(1, bool), *no_map)
+    assert not conflict_labels(*args, reach=MAP_AHEAD).any()
+    assert conflict_labels(*args, reach=MAP_AHEAD, brake=4.0).tolist() == [True, False]
 
 
 def test_off_road_is_more_than_half_a_lane_from_every_centreline():

@@ -52,6 +52,8 @@ def test_resume_continues_from_last_epoch(tiny_data, tiny_run, tmp_path):
         "24",
         "--conflict-weight",
         "2.5",
+        "--conflict-brake",
+        "4",
     ]
     assert train([*args, "--epochs", "1"]) == 0
     assert train([*args, "--epochs", "2", "--resume"]) == 0
@@ -59,6 +61,11 @@ def test_resume_continues_from_last_epoch(tiny_data, tiny_run, tmp_path):
     assert [h["epoch"] for h in provenance["history"]] == [0, 1]
     # the flags reach the config the loss uses
     assert (model.config.train_vocab_subset, model.config.conflict_weight) == (24, 2.5)
+    assert model.config.conflict_brake == 4.0
+    # Stopping-gap labels add conflicts to the overlap labels (same data and vocabulary) and drop none.
+    with np.load(tiny_run / "labels-train.npz") as plain, np.load(tmp_path / "labels-train.npz") as braking:
+        np.testing.assert_array_equal(plain["target_index"], braking["target_index"])
+        assert not (plain["conflict_bits"] & ~braking["conflict_bits"]).any()
 
 
 def test_init_fine_tunes_from_a_checkpoint(tiny_data, tiny_run, tmp_path):

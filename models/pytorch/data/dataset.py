@@ -86,12 +86,12 @@ def load_split(data: str | Path, split: str) -> DemoSplit:
 
 
 def _labels_chunk(
-    vocabulary: np.ndarray, arrays: dict[str, np.ndarray], dt: float, headway: tuple[float, ...]
+    vocabulary: np.ndarray, arrays: dict[str, np.ndarray], dt: float, headway: tuple[float, ...], brake: float
 ) -> np.ndarray:
     out = np.empty((len(arrays["agent_boxes"]), len(vocabulary)), dtype=bool)
     for i in range(len(out)):
         sample = (arrays[k][i] for k in CONFLICT_KEYS)
-        out[i] = conflict_labels(vocabulary, *sample, reach=MAP_AHEAD, dt=dt, headway=headway)
+        out[i] = conflict_labels(vocabulary, *sample, reach=MAP_AHEAD, dt=dt, headway=headway, brake=brake)
     return out
 
 
@@ -101,11 +101,13 @@ def compute_labels(
     workers: int = 2,
     dt: float = 0.5,
     headway: tuple[float, ...] = (),
+    brake: float = 0.0,
     conflicts: bool = True,
 ) -> dict[str, np.ndarray]:
     """Best-match index (S,) and conflict labels packed as bits (S, ceil(N/8)) for a split;
-    `headway` (seconds) adds closing-too-fast conflicts at waypoints `dt` apart. Without
-    `conflicts` every bit is 0 (for a loss that reads none)."""
+    `headway` (seconds) adds closing-too-fast conflicts and `brake` (m/s^2, > 0) ending-too-fast
+    ones, at waypoints `dt` apart. Without `conflicts` every bit is 0 (for a loss that reads
+    none)."""
     target_index = best_match(split.arrays["trajectory"], vocabulary)
     if not conflicts:
         bits = np.zeros((len(split), -(-len(vocabulary) // 8)), np.uint8)
@@ -115,9 +117,9 @@ def compute_labels(
     n = len(jobs)
     if workers > 1:
         with ProcessPoolExecutor(workers) as pool:
-            parts = list(pool.map(_labels_chunk, [vocabulary] * n, jobs, [dt] * n, [headway] * n))
+            parts = list(pool.map(_labels_chunk, [vocabulary] * n, jobs, [dt] * n, [headway] * n, [brake] * n))
     else:
-        parts = [_labels_chunk(vocabulary, j, dt, headway) for j in jobs]
+        parts = [_labels_chunk(vocabulary, j, dt, headway, brake) for j in jobs]
     return {"target_index": target_index, "conflict_bits": np.packbits(np.concatenate(parts), axis=1)}
 
 
