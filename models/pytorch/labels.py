@@ -66,18 +66,17 @@ def prepare_labels(
 ) -> dict[str, np.ndarray]:
     # Headway labels also depend on the waypoint spacing and the lane-change rule, stopping-gap
     # labels on the spacing. Without either, the key is the one overlap-only labels always had.
-    headway = (
+    rules = (
         np.asarray([*config.conflict_headway_s, config.dt, LANE_CHANGE_Y], np.float64).tobytes()
         if config.conflict_headway_s
         else b""
     )
     if config.conflict_brake > 0:
-        headway += np.asarray([config.conflict_brake, config.dt], np.float64).tobytes() + b"brake"
-
+        rules += np.asarray([config.conflict_brake, config.dt], np.float64).tobytes() + b"brake"
     # The deterministic planner's regression loss never reads conflicts: it skips labelling them.
     conflicts = config.planner == "probabilistic"
     key = hashlib.sha256(
-        vocab.tobytes() + split.arrays["trajectory"].tobytes() + headway + bytes([conflicts])
+        vocab.tobytes() + split.arrays["trajectory"].tobytes() + rules + bytes([conflicts])
     ).hexdigest()[:16]
     if path.exists():
         with np.load(path) as cached:
