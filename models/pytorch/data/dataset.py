@@ -11,6 +11,7 @@ import json
 import logging
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -114,12 +115,12 @@ def compute_labels(
         return {"target_index": target_index, "conflict_bits": bits}
     chunks = np.array_split(np.arange(len(split)), max(workers * 8, 1))
     jobs = [{k: split.arrays[k][c] for k in CONFLICT_KEYS} for c in chunks if len(c)]
-    n = len(jobs)
+    label = partial(_labels_chunk, vocabulary, dt=dt, headway=headway, brake=brake)
     if workers > 1:
         with ProcessPoolExecutor(workers) as pool:
-            parts = list(pool.map(_labels_chunk, [vocabulary] * n, jobs, [dt] * n, [headway] * n, [brake] * n))
+            parts = list(pool.map(label, jobs))
     else:
-        parts = [_labels_chunk(vocabulary, j, dt, headway, brake) for j in jobs]
+        parts = [label(j) for j in jobs]
     return {"target_index": target_index, "conflict_bits": np.packbits(np.concatenate(parts), axis=1)}
 
 
